@@ -1,0 +1,393 @@
+r"""Dynamic Mode Decomposition with control (DMDc), batch and online.
+
+The model is :math:`\xi_{k+1} \approx A \xi_k + B u_k`. With snapshots as
+columns, :math:`X = [\xi_1 \dots \xi_{M-1}]`, :math:`U = [u_1 \dots u_{M-1}]`,
+:math:`Y = [\xi_2 \dots \xi_M]` and :math:`\Omega = [X; U]`, DMDc solves
+:math:`[A\;B] = Y \Omega^{\dagger}` (the paper's :math:`A_P = \Xi_P (\Omega^T)^\dagger`).
+
+Why QR and not the normal equations: the paper's toy system is unstable, so
+:math:`\kappa(\Omega)` reaches :math:`10^5` within a dozen snapshots, and
+:math:`\Omega\Omega^T` squares it (about ten lost digits). :func:`dmdc` uses a
+Householder QR of the augmented matrix :math:`[\Omega^T \mid Y^T]`, which is
+backward stable and agrees with :func:`numpy.linalg.lstsq` to rounding. The QR is
+vectorised over any leading batch axes (a Monte Carlo over trials is one call)
+and processed in cache-sized chunks with the batch axis innermost.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from scipy.linalg.blas import ddot as _ddot, dgemv as _dgemv, dger as _dger
+
+from ._checks import as_finite_array, check_int, check_probability
+
+__all__ = ["DMDcFit", "dmdc", "numerical_rank", "has_full_rank", "OnlineDMDc"]
+
+_CHUNK = 2048  # fits processed together: keeps the working set (k*(n+m+n)*8*CHUNK bytes) in cache
+
+
+def _default_rtol(k: int, q: int) -> float:
+    # Same convention as numpy.linalg.matrix_rank: sigma_i > sigma_max * max(k, q) * eps.
+    return max(k, q) * np.finfo(float).eps
+
+
+@dataclass(frozen=True)
+class DMDcFit:
+    """Result of a DMDc fit. Arrays carry the batch shape of the input in front.
+
+    Attributes
+    ----------
+    A : ndarray, shape (..., n, n)
+    B : ndarray, shape (..., n, m)
+    rank : ndarray of int, shape (...)
+        Numerical rank of :math:`\\Omega = [X; U]` (tolerance ``rtol``).
+    cond : ndarray, shape (...)
+        Spectral condition number :math:`\\kappa(\\Omega) = \\sigma_1/\\sigma_q` (inf if rank deficient).
+    residual : ndarray, shape (...)
+        Frobenius norm of :math:`Y - A X - B U`.
+    singular_values : ndarray, shape (..., q)
+        Singular values of :math:`\\Omega`, descending.
+    rtol : float
+        Relative tolerance used for ``rank``.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    rank: np.ndarray
+    cond: np.ndarray
+    residual: np.ndarray
+    singular_values: np.ndarray
+    rtol: float
+
+    @property
+    def G(self) -> np.ndarray:
+        """The stacked operator :math:`[A\\;B]`, shape (..., n, n + m)."""
+        return np.concatenate([self.A, self.B], axis=-1)
+
+    @property
+    def full_rank(self) -> np.ndarray:
+        """True where :math:`\\Omega` has full row rank n + m (the fit is unique)."""
+        return self.rank == self.A.shape[-1] + self.B.shape[-1]
+
+    def predict(self, x, u) -> np.ndarray:
+        """One-step prediction :math:`A x + B u` for column-stacked ``x`` (..., n, k) and ``u`` (..., m, k)."""
+        return self.A @ np.asarray(x, float) + self.B @ np.asarray(u, float)
+
+
+def numerical_rank(M, rtol: float | None = None) -> np.ndarray:
+    """Numerical rank of (a batch of) matrices: singular values above ``rtol * sigma_max``.
+
+    Parameters
+    ----------
+    M : array_like, shape (..., p, k)
+    rtol : float, optional
+        Relative tolerance; default ``max(p, k) * eps`` (as :func:`numpy.linalg.matrix_rank`).
+    """
+    M = as_finite_array("M", M, min_ndim=2)
+    p, k = M.shape[-2:]
+    rtol = _default_rtol(p, k) if rtol is None else float(rtol)
+    s = np.linalg.svd(M, compute_uv=False)
+    return np.sum(s > rtol * s[..., :1], axis=-1)
+
+
+def _stack_omega(X: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """Omega = [X; U] with the batch shapes broadcast together."""
+    batch = np.broadcast_shapes(X.shape[:-2], U.shape[:-2])
+    return np.concatenate([np.broadcast_to(X, batch + X.shape[-2:]), np.broadcast_to(U, batch + U.shape[-2:])],
+                          axis=-2)
+
+
+def has_full_rank(X, U, rtol: float | None = None):
+    """Algorithm 1's rank check: does :math:`\\Omega = [X; U]` have full row rank ``n + m``?
+
+    Full row rank of :math:`\\Omega` (equivalently full *column* rank of
+    :math:`\\Omega^T`, the paper's wording) is exactly the condition under which
+    the DMDc least-squares problem has a unique solution.
+
+    Parameters
+    ----------
+    X : array_like, shape (..., n, k)
+    U : array_like, shape (..., m, k)
+    rtol : float, optional
+        Relative singular-value tolerance; default ``max(n + m, k) * eps``.
+    """
+    Om = _stack_omega(np.asarray(X, float), np.asarray(U, float))
+    q, k = Om.shape[-2:]
+    if k < q:
+        return np.zeros(Om.shape[:-2], bool) if Om.ndim > 2 else False
+    r = numerical_rank(Om, rtol)
+    return r == q
+
+
+def _validate(X, U, Y):
+    X = as_finite_array("X", X, min_ndim=2)
+    U = as_finite_array("U", U, min_ndim=2)
+    Y = as_finite_array("Y", Y, min_ndim=2)
+    n, k = X.shape[-2:]
+    m = U.shape[-2]
+    if U.shape[-1] != k:
+        raise ValueError(f"U must have as many snapshots (columns) as X: X has {k}, U has {U.shape[-1]}")
+    if Y.shape[-2:] != (n, k):
+        raise ValueError(f"Y must have shape (..., {n}, {k}) like X; got {Y.shape}")
+    try:
+        batch = np.broadcast_shapes(X.shape[:-2], U.shape[:-2], Y.shape[:-2])
+    except ValueError as exc:
+        raise ValueError(
+            f"batch shapes of X {X.shape[:-2]}, U {U.shape[:-2]} and Y {Y.shape[:-2]} do not broadcast") from exc
+    return X, U, Y, batch, n, m, k
+
+
+def _householder_chunk(W: np.ndarray, q: int, n: int):
+    """Least squares on one chunk laid out as W (k, q + n, C), batch innermost; W is overwritten.
+
+    Returns Z (q, n, C) solving min ||W[:, :q] Z - W[:, q:]||, R (q, q, C) and the residual norm (C,).
+    """
+    k = W.shape[0]
+    for j in range(q):
+        x = W[j:, j, :]
+        alpha = np.sqrt(np.einsum("ic,ic->c", x, x))
+        v = x.copy()
+        # Sign choice avoids cancellation in v[0] (standard Householder).
+        v[0] += np.where(x[0] >= 0, alpha, -alpha)
+        vv = np.einsum("ic,ic->c", v, v)
+        beta = np.divide(2.0, vv, out=np.zeros_like(vv), where=vv > 0)
+        sub = W[j:, j:, :]
+        proj = np.einsum("ic,ijc->jc", v, sub)
+        proj *= beta
+        sub -= v[:, None, :] * proj[None, :, :]
+    R = W[:q, :q, :]
+    c = W[:q, q:, :]
+    resid = np.sqrt(np.einsum("ijc,ijc->c", W[q:, q:, :], W[q:, q:, :])) if k > q else np.zeros(W.shape[2])
+    Z = np.empty((q, n, W.shape[2]))
+    for i in range(q - 1, -1, -1):
+        acc = c[i].copy()
+        if i + 1 < q:
+            acc -= np.einsum("jc,jnc->nc", R[i, i + 1:], Z[i + 1:])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            Z[i] = acc / R[i, i]
+    return Z, R, resid
+
+
+def _svd_solve(Om: np.ndarray, Y: np.ndarray, rank, rtol: float):
+    """Minimum-norm (optionally rank-truncated) solution G = Y Om^+ via SVD; batched."""
+    Uo, s, Vh = np.linalg.svd(Om, full_matrices=False)  # Om (..., q, k) = Uo diag(s) Vh
+    q = Om.shape[-2]
+    keep = s > rtol * s[..., :1]
+    if rank is not None:
+        keep &= np.arange(q) < rank
+    sinv = np.where(keep, 1.0 / np.where(keep, s, 1.0), 0.0)
+    # G = Y Vh^T diag(sinv) Uo^T
+    G = ((Y @ np.swapaxes(Vh, -1, -2)) * sinv[..., None, :]) @ np.swapaxes(Uo, -1, -2)
+    return G, s
+
+
+def dmdc(X, U, Y, rank: int | None = None, rtol: float | None = None) -> DMDcFit:
+    """Fit :math:`Y \\approx A X + B U` by least squares (DMDc).
+
+    Parameters
+    ----------
+    X : array_like, shape (..., n, k)
+        State snapshots as columns.
+    U : array_like, shape (..., m, k)
+        Inputs as columns (the batch shape may broadcast, e.g. one input for all trials).
+    Y : array_like, shape (..., n, k)
+        Shifted state snapshots.
+    rank : int, optional
+        Truncation rank of :math:`\\Omega` (1 <= rank <= n + m). ``None`` keeps the full rank.
+    rtol : float, optional
+        Relative singular-value tolerance for the rank; default ``max(n + m, k) * eps``.
+
+    Returns
+    -------
+    DMDcFit
+
+    Notes
+    -----
+    The default path is a batched Householder QR (backward stable). Fits whose
+    :math:`\\Omega` is numerically rank deficient, and all truncated fits, use the
+    SVD pseudo-inverse (the minimum-norm solution), as the paper's
+    :math:`(\\Omega^T)^\\dagger` does.
+    Requires ``k >= n + m`` snapshots unless ``rank`` is given (then ``k >= rank``).
+    """
+    X, U, Y, batch, n, m, k = _validate(X, U, Y)
+    q = n + m
+    if rank is not None:
+        rank = check_int("rank", rank, minimum=1, maximum=q)
+    need = q if rank is None else rank
+    if k < need:
+        raise ValueError(
+            f"too few snapshots: DMDc with n={n} states and m={m} inputs needs k >= {need} columns "
+            f"(n_snapshots - 1 >= {need}); got k={k}")
+    rtol = _default_rtol(k, q) if rtol is None else check_probability("rtol", rtol)
+
+    Xb = np.broadcast_to(X, batch + (n, k))
+    Ub = np.broadcast_to(U, batch + (m, k))
+    Yb = np.broadcast_to(Y, batch + (n, k))
+    N = int(np.prod(batch, dtype=int))
+    if rank is not None:
+        Om = np.concatenate([Xb, Ub], axis=-2)
+        G, s = _svd_solve(Om, Yb, rank, rtol)
+        r = np.minimum(np.sum(s > rtol * s[..., :1], axis=-1), rank)
+        resid = np.linalg.norm((Yb - G @ Om).reshape(batch + (-1,)), axis=-1)
+        with np.errstate(divide="ignore"):
+            cond = s[..., 0] / s[..., -1]
+        return DMDcFit(G[..., :n], G[..., n:], r, cond, resid, s, rtol)
+
+    # Batch-innermost layout (k, q + n, N): every vector op runs over contiguous trials.
+    W_all = np.empty((k, q + n, N))
+    W_all[:, :n, :] = np.moveaxis(Xb.reshape(N, n, k), 0, -1).transpose(1, 0, 2)
+    W_all[:, n:q, :] = np.moveaxis(Ub.reshape(N, m, k), 0, -1).transpose(1, 0, 2)
+    W_all[:, q:, :] = np.moveaxis(Yb.reshape(N, n, k), 0, -1).transpose(1, 0, 2)
+    G = np.empty((N, n, q))
+    Rs = np.empty((N, q, q))
+    resid = np.empty(N)
+    for lo in range(0, N, _CHUNK):
+        hi = min(N, lo + _CHUNK)
+        W = np.ascontiguousarray(W_all[:, :, lo:hi])
+        Z, R, res = _householder_chunk(W, q, n)
+        G[lo:hi] = Z.transpose(2, 1, 0)
+        Rs[lo:hi] = R.transpose(2, 0, 1)
+        resid[lo:hi] = res
+    # Singular values of Omega are those of R (Omega^T = Q R).
+    s = np.linalg.svd(np.triu(Rs), compute_uv=False)
+    rk = np.sum(s > rtol * s[:, :1], axis=-1)
+    bad = (rk < q) | ~np.all(np.isfinite(G), axis=(1, 2))
+    if np.any(bad):
+        Om = np.concatenate([Xb.reshape(N, n, k)[bad], Ub.reshape(N, m, k)[bad]], axis=-2)
+        Gb, _ = _svd_solve(Om, Yb.reshape(N, n, k)[bad], None, rtol)
+        G[bad] = Gb
+        resid[bad] = np.linalg.norm((Yb.reshape(N, n, k)[bad] - Gb @ Om).reshape(int(bad.sum()), -1), axis=-1)
+    with np.errstate(divide="ignore"):
+        cond = np.where(rk == q, s[:, 0] / s[:, -1], np.inf)
+    G = G.reshape(batch + (n, q))
+    return DMDcFit(
+        A=G[..., :n], B=G[..., n:], rank=rk.reshape(batch), cond=cond.reshape(batch),
+        residual=resid.reshape(batch), singular_values=s.reshape(batch + (q,)), rtol=rtol)
+
+
+class OnlineDMDc:
+    """Recursive DMDc by rank-one (Sherman-Morrison) updates, with optional forgetting.
+
+    Maintains :math:`G = [A\\;B]` and :math:`P = (\\sum_i \\lambda^{N-i} w_i w_i^T)^{-1}`
+    with :math:`w = [x; u]`. Each :meth:`update` costs :math:`O((n+m)^2 + n(n+m))`
+    regardless of how many samples have been seen. With ``forgetting=1`` the
+    estimate equals the batch :func:`dmdc` fit on all data seen (initial block
+    plus updates) up to rounding.
+
+    Parameters
+    ----------
+    n, m : int
+        State and input dimensions.
+    forgetting : float, default 1.0
+        Exponential forgetting factor :math:`\\lambda \\in (0, 1]`; a sample's weight
+        decays as :math:`\\lambda^{\\text{age}}` (effective memory :math:`1/(1-\\lambda)`).
+    batch_shape : tuple of int, default ()
+        Run independent estimators side by side (one per trial); arrays then carry
+        this shape in front and :meth:`update` takes ``(..., n)`` vectors.
+
+    Attributes
+    ----------
+    A, B : ndarray
+        Views into the current :math:`[A\\;B]` (updated in place).
+    P : ndarray
+        Current inverse (weighted) Gram matrix.
+    n_samples : int
+        Samples absorbed (initial block plus updates).
+    """
+
+    def __init__(self, n: int, m: int, forgetting: float = 1.0, batch_shape: tuple = ()):
+        self.n = check_int("n", n, minimum=1)
+        self.m = check_int("m", m, minimum=0)
+        self.forgetting = check_probability("forgetting", forgetting)
+        self.batch_shape = tuple(int(b) for b in batch_shape)
+        q = self.n + self.m
+        shape = self.batch_shape
+        if not shape:
+            # One estimator: G and P are views into a single Fortran-ordered matrix M = [G; P],
+            # so one BLAS gemv gives [G w; P w] and one BLAS ger applies both rank-one updates.
+            self._M = np.zeros((self.n + q, q), order="F")
+            self.G = self._M[: self.n]
+            self.P = self._M[self.n:]
+            self._w = np.empty(q)
+            self._v = np.empty(self.n + q)
+            self._yz = np.zeros(self.n + q)
+            self._c = np.empty(self.n + q)
+        else:
+            self.G = np.zeros(shape + (self.n, q))
+            self.P = np.zeros(shape + (q, q))
+        self.n_samples = 0
+        self.initialized = False
+
+    @property
+    def A(self) -> np.ndarray:
+        return self.G[..., : self.n]
+
+    @property
+    def B(self) -> np.ndarray:
+        return self.G[..., self.n:]
+
+    def fit(self, X, U, Y) -> "OnlineDMDc":
+        """Initialise from a batch of snapshots (columns), as Algorithm 1's initialisation does.
+
+        Needs :math:`\\Omega = [X; U]` of full row rank ``n + m`` (so that P exists).
+        """
+        X, U, Y, batch, n, m, k = _validate(X, U, Y)
+        if (n, m) != (self.n, self.m):
+            raise ValueError(f"X, U must have n={self.n} and m={self.m} rows; got n={n}, m={m}")
+        if batch != self.batch_shape:
+            raise ValueError(f"batch shape of the data {batch} must equal batch_shape {self.batch_shape}")
+        fit = dmdc(X, U, Y)
+        if not np.all(fit.full_rank):
+            raise ValueError("Omega = [X; U] must have full row rank n + m to initialise OnlineDMDc; "
+                             f"got rank {np.min(fit.rank)} < {n + m} (use more or more exciting snapshots)")
+        Om = _stack_omega(X, U)
+        # P = (Om Om^T)^{-1} through the QR of Om^T: Om Om^T = R^T R, so P = R^{-1} R^{-T}.
+        R = np.linalg.qr(np.swapaxes(Om, -1, -2), mode="r")
+        Rinv = np.linalg.inv(R)
+        self.P[...] = Rinv @ np.swapaxes(Rinv, -1, -2)
+        self.G[...] = fit.G
+        self.n_samples = k
+        self.initialized = True
+        return self
+
+    def update(self, x, u, y) -> "OnlineDMDc":
+        """Absorb one snapshot triplet: ``y ≈ A x + B u``.
+
+        Parameters
+        ----------
+        x : array_like, shape (..., n)
+        u : array_like, shape (..., m)
+        y : array_like, shape (..., n)
+        """
+        if not self.initialized:
+            raise ValueError("OnlineDMDc.update called before fit(X, U, Y) initialised it")
+        lam = self.forgetting
+        n = self.n
+        if not self.batch_shape:
+            # Hot path (one estimator, no allocation): with M = [G; P] and v = M w = [G w; P w],
+            #   G += (y - G w) (P w)^T / d,  P -= (P w)(P w)^T / d,  d = lambda + w^T P w,
+            # i.e. M += c (P w)^T / d with c = [y; 0] - v.
+            w, v, yz, c = self._w, self._v, self._yz, self._c
+            w[:n] = x
+            w[n:] = u
+            _dgemv(1.0, self._M, w, 0.0, v, overwrite_y=1)
+            Pw = v[n:]
+            denom = lam + _ddot(w, Pw)
+            yz[:n] = y
+            np.subtract(yz, v, out=c)
+            _dger(1.0 / denom, c, Pw, a=self._M, overwrite_a=1)
+            if lam != 1.0:
+                self.P /= lam
+        else:
+            w = np.concatenate([np.asarray(x, float), np.asarray(u, float)], axis=-1)
+            Pw = np.einsum("...ij,...j->...i", self.P, w)
+            denom = lam + np.einsum("...i,...i->...", w, Pw)
+            err = np.asarray(y, float) - np.einsum("...ij,...j->...i", self.G, w)
+            self.G += (err / denom[..., None])[..., :, None] * Pw[..., None, :]
+            self.P -= (Pw / denom[..., None])[..., :, None] * Pw[..., None, :]
+            if lam != 1.0:
+                self.P /= lam
+        self.n_samples += 1
+        return self

@@ -1,0 +1,78 @@
+"""Atomic output helpers: an interrupted run never leaves a half-written file.
+
+Every writer renders into a temporary file in the destination directory and
+moves it into place with :func:`os.replace`, which is atomic on POSIX.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Iterator
+
+__all__ = ["atomic_path", "write_csv", "write_json", "write_text", "output_dirs", "save_figure"]
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on success move it over ``path``.
+
+    On any exception the temporary file is removed and ``path`` is untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix, dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_text(path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
+def write_json(path, obj) -> Path:
+    """Write ``obj`` as pretty JSON atomically."""
+    return write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=float) + "\n")
+
+
+def write_csv(df, path, *, float_format: str = "%.10g") -> Path:
+    """Write a pandas DataFrame as CSV atomically (no index, fixed float format)."""
+    with atomic_path(path) as tmp:
+        df.to_csv(tmp, index=False, float_format=float_format)
+    return Path(path)
+
+
+def output_dirs(out_dir) -> tuple[Path, Path]:
+    """Create and return ``(out_dir/data, out_dir/figures)``."""
+    out = Path(out_dir)
+    data, figs = out / "data", out / "figures"
+    data.mkdir(parents=True, exist_ok=True)
+    figs.mkdir(parents=True, exist_ok=True)
+    return data, figs
+
+
+def save_figure(fig, stem, formats=("png", "pdf"), dpi: int = 200) -> list[Path]:
+    """Save ``fig`` as ``stem.png`` and ``stem.pdf`` atomically; returns the paths.
+
+    PDF metadata dates are removed so that the same figure gives the same bytes.
+    """
+    stem = Path(stem)
+    paths = []
+    for fmt in formats:
+        target = stem.with_suffix("." + fmt)
+        meta = {"CreationDate": None} if fmt == "pdf" else ({"Software": None} if fmt == "png" else None)
+        with atomic_path(target) as tmp:
+            fig.savefig(tmp, format=fmt, dpi=dpi, metadata=meta, bbox_inches="tight")
+        paths.append(target)
+    return paths
