@@ -1,0 +1,47 @@
+"""Source notebooks are committed clean: outputs cleared, kernel python3, one parameters cell."""
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+MAKEFILE = (ROOT / "Makefile").read_text()
+STEMS = re.search(r"^NOTEBOOKS := (.*)$", MAKEFILE, re.M).group(1).split()
+
+
+def test_makefile_lists_three_notebooks_that_exist():
+    assert len(STEMS) == 3
+    for stem in STEMS:
+        assert (ROOT / "notebooks" / f"{stem}.ipynb").is_file(), stem
+
+
+@pytest.mark.parametrize("stem", STEMS)
+def test_source_notebook_is_clean(stem):
+    nb = json.loads((ROOT / "notebooks" / f"{stem}.ipynb").read_text())
+    assert nb["metadata"]["kernelspec"]["name"] == "python3"
+    code = [c for c in nb["cells"] if c["cell_type"] == "code"]
+    assert code, "a notebook without code"
+    for c in code:
+        assert c.get("outputs") == [] and c.get("execution_count") is None, "commit notebooks with outputs cleared"
+    tagged = [c for c in nb["cells"] if "parameters" in c.get("metadata", {}).get("tags", [])]
+    assert len(tagged) == 1, "papermill needs exactly one cell tagged 'parameters'"
+    assert re.search(r"^out_dir\s*=", "".join(tagged[0]["source"]), re.M), "every notebook takes out_dir"
+
+
+@pytest.mark.parametrize("stem", STEMS)
+def test_notebook_is_teaching_material(stem):
+    """A markdown explanation precedes (almost) every code cell."""
+    nb = json.loads((ROOT / "notebooks" / f"{stem}.ipynb").read_text())
+    cells = nb["cells"]
+    code_idx = [i for i, c in enumerate(cells) if c["cell_type"] == "code"]
+    explained = sum(1 for i in code_idx if i > 0 and cells[i - 1]["cell_type"] == "markdown")
+    assert explained >= 0.7 * len(code_idx)
+
+
+@pytest.mark.parametrize("name", ["paper", "smoke"])
+def test_parameter_sets_name_the_notebooks(name):
+    from dhc_study.params import load_set
+
+    params = load_set(ROOT / "params" / f"{name}.yaml")
+    assert set(params) == set(STEMS)
