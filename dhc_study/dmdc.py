@@ -25,7 +25,7 @@ from ._checks import as_finite_array, check_int, check_probability
 
 __all__ = ["DMDcFit", "dmdc", "numerical_rank", "has_full_rank", "OnlineDMDc"]
 
-_CHUNK = 2048  # fits processed together: keeps the working set (k*(n+m+n)*8*CHUNK bytes) in cache
+_CHUNK = 8192  # fits processed together: the working set (k*(n+m+n)*8*CHUNK bytes) stays in L2 for small fits
 
 
 def _default_rtol(k: int, q: int) -> float:
@@ -142,21 +142,28 @@ def _validate(X, U, Y):
 def _householder_chunk(W: np.ndarray, q: int, n: int):
     """Least squares on one chunk laid out as W (k, q + n, C), batch innermost; W is overwritten.
 
-    Returns Z (q, n, C) solving min ||W[:, :q] Z - W[:, q:]||, R (q, q, C) and the residual norm (C,).
+    Returns Z (q, n, C) solving min ||W[:, :q] Z - W[:, q:]||, R (q, q, C) (upper
+    triangular, a view into W) and the residual norm (C,).
     """
     k = W.shape[0]
     for j in range(q):
         x = W[j:, j, :]
         alpha = np.sqrt(np.einsum("ic,ic->c", x, x))
+        x0 = x[0]
+        # Sign choice avoids cancellation in v[0] (standard Householder); then
+        # ||v||^2 = 2 alpha (alpha + |x0|) exactly, which saves a reduction.
+        salpha = np.copysign(alpha, x0)
         v = x.copy()
-        # Sign choice avoids cancellation in v[0] (standard Householder).
-        v[0] += np.where(x[0] >= 0, alpha, -alpha)
-        vv = np.einsum("ic,ic->c", v, v)
+        v[0] += salpha
+        vv = 2.0 * alpha * (alpha + np.abs(x0))
         beta = np.divide(2.0, vv, out=np.zeros_like(vv), where=vv > 0)
-        sub = W[j:, j:, :]
+        # Column j itself becomes (-salpha, 0, ..., 0): write it instead of computing it.
+        sub = W[j:, j + 1:, :]
         proj = np.einsum("ic,ijc->jc", v, sub)
         proj *= beta
         sub -= v[:, None, :] * proj[None, :, :]
+        W[j, j, :] = -salpha
+        W[j + 1:, j, :] = 0.0
     R = W[:q, :q, :]
     c = W[:q, q:, :]
     resid = np.sqrt(np.einsum("ijc,ijc->c", W[q:, q:, :], W[q:, q:, :])) if k > q else np.zeros(W.shape[2])
@@ -168,6 +175,67 @@ def _householder_chunk(W: np.ndarray, q: int, n: int):
         with np.errstate(divide="ignore", invalid="ignore"):
             Z[i] = acc / R[i, i]
     return Z, R, resid
+
+
+_EPS = np.finfo(float).eps
+
+
+def _jacobi_singular_values(R: np.ndarray, max_sweeps: int = 30) -> np.ndarray:
+    """Singular values of a batch of small square matrices R (q, q, C), batch innermost.
+
+    One-sided (Hestenes) Jacobi applied to the rows of R: plane rotations
+    orthogonalise the rows pairwise until every pair satisfies
+    :math:`|r_i \\cdot r_j| \\le q\\,\\epsilon\\,\\|r_i\\|\\|r_j\\|`; the row norms are then the
+    singular values. Unlike the eigenvalues of :math:`R R^T`, this has high
+    *relative* accuracy for the small singular values too (they set
+    :math:`\\kappa(\\Omega)` and the rank), and, vectorised over the contiguous batch
+    axis, it is several times faster than a batched LAPACK SVD of 3x3 matrices.
+    For a triangular R from QR, two or three sweeps suffice. Returns (q, C), descending.
+    """
+    q, _, C = R.shape
+    rows = [R[i].copy() for i in range(q)]  # each (q, C)
+    nn = [np.einsum("ic,ic->c", r, r) for r in rows]
+    # Scale each matrix to unit Frobenius norm so that squares below cannot overflow.
+    scale = np.sqrt(sum(nn))
+    scale[scale == 0] = 1.0
+    inv = 1.0 / scale
+    for r, s2 in zip(rows, nn):
+        r *= inv
+        s2 *= inv * inv
+    tol2 = (q * _EPS) ** 2
+    for _ in range(max_sweeps):
+        rotated = False
+        for i in range(q - 1):
+            for j in range(i + 1, q):
+                ri, rj = rows[i], rows[j]
+                g = np.einsum("ic,ic->c", ri, rj)
+                if not rotated and np.any(g * g > tol2 * (nn[i] * nn[j])):
+                    rotated = True
+                # Rotation angle from the 2x2 Gram [[nn_i, g], [g, nn_j]]:
+                # t = tan(phi) = 2g sign(d) / (|d| + sqrt(d^2 + 4 g^2)), d = nn_j - nn_i (the stable root).
+                d = nn[j] - nn[i]
+                g2 = g + g
+                den = np.abs(d)
+                den += np.sqrt(d * d + g2 * g2)
+                den[den == 0] = 1.0  # g = 0 and d = 0: nothing to rotate (t = 0)
+                t = g2 * np.copysign(1.0, d)
+                t /= den
+                c = 1.0 / np.sqrt(1.0 + t * t)
+                s = c * t
+                new_i = c * ri
+                new_i -= s * rj
+                rj *= c
+                rj += s * ri
+                rows[i] = new_i
+                tg = t * g
+                nn[i] -= tg  # exact norm updates of a Jacobi rotation
+                nn[j] += tg
+        if not rotated:
+            break
+    sv = np.sqrt(np.stack([np.einsum("ic,ic->c", r, r) for r in rows]))
+    sv *= scale
+    sv.sort(axis=0)
+    return sv[::-1]
 
 
 def _svd_solve(Om: np.ndarray, Y: np.ndarray, rank, rtol: float):
@@ -235,23 +303,25 @@ def dmdc(X, U, Y, rank: int | None = None, rtol: float | None = None) -> DMDcFit
             cond = s[..., 0] / s[..., -1]
         return DMDcFit(G[..., :n], G[..., n:], r, cond, resid, s, rtol)
 
-    # Batch-innermost layout (k, q + n, N): every vector op runs over contiguous trials.
-    W_all = np.empty((k, q + n, N))
-    W_all[:, :n, :] = np.moveaxis(Xb.reshape(N, n, k), 0, -1).transpose(1, 0, 2)
-    W_all[:, n:q, :] = np.moveaxis(Ub.reshape(N, m, k), 0, -1).transpose(1, 0, 2)
-    W_all[:, q:, :] = np.moveaxis(Yb.reshape(N, n, k), 0, -1).transpose(1, 0, 2)
+    # Each chunk is filled straight from the input slices into the batch-innermost
+    # layout (k, q + n, C), so every vector operation runs over contiguous trials.
+    Xf, Uf, Yf = Xb.reshape(N, n, k), Ub.reshape(N, m, k), Yb.reshape(N, n, k)
     G = np.empty((N, n, q))
-    Rs = np.empty((N, q, q))
+    s = np.empty((N, q))
     resid = np.empty(N)
+    C = min(_CHUNK, N)
+    W = np.empty((k, q + n, C))
     for lo in range(0, N, _CHUNK):
         hi = min(N, lo + _CHUNK)
-        W = np.ascontiguousarray(W_all[:, :, lo:hi])
-        Z, R, res = _householder_chunk(W, q, n)
+        Wc = W[:, :, : hi - lo]
+        Wc[:, :n] = Xf[lo:hi].transpose(2, 1, 0)
+        Wc[:, n:q] = Uf[lo:hi].transpose(2, 1, 0)
+        Wc[:, q:] = Yf[lo:hi].transpose(2, 1, 0)
+        Z, R, res = _householder_chunk(Wc, q, n)
         G[lo:hi] = Z.transpose(2, 1, 0)
-        Rs[lo:hi] = R.transpose(2, 0, 1)
+        # Singular values of Omega are those of R (Omega^T = Q R).
+        s[lo:hi] = _jacobi_singular_values(R).T
         resid[lo:hi] = res
-    # Singular values of Omega are those of R (Omega^T = Q R).
-    s = np.linalg.svd(np.triu(Rs), compute_uv=False)
     rk = np.sum(s > rtol * s[:, :1], axis=-1)
     bad = (rk < q) | ~np.all(np.isfinite(G), axis=(1, 2))
     if np.any(bad):
@@ -369,15 +439,17 @@ class OnlineDMDc:
             # Hot path (one estimator, no allocation): with M = [G; P] and v = M w = [G w; P w],
             #   G += (y - G w) (P w)^T / d,  P -= (P w)(P w)^T / d,  d = lambda + w^T P w,
             # i.e. M += c (P w)^T / d with c = [y; 0] - v.
-            w, v, yz, c = self._w, self._v, self._yz, self._c
+            # BLAS wrappers are called with positional arguments: f2py keyword parsing costs
+            # about a microsecond per call, a sizeable part of a ~7 us step.
+            w, v, yz, c, M = self._w, self._v, self._yz, self._c, self._M
             w[:n] = x
             w[n:] = u
-            _dgemv(1.0, self._M, w, 0.0, v, overwrite_y=1)
+            _dgemv(1.0, M, w, 0.0, v, 0, 1, 0, 1, 0, 1)  # v = M w (overwrite_y=1)
             Pw = v[n:]
             denom = lam + _ddot(w, Pw)
             yz[:n] = y
             np.subtract(yz, v, out=c)
-            _dger(1.0 / denom, c, Pw, a=self._M, overwrite_a=1)
+            _dger(1.0 / denom, c, Pw, 1, 1, M, 0, 0, 1)  # M += c Pw^T / denom, in place
             if lam != 1.0:
                 self.P /= lam
         else:
