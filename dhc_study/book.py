@@ -288,6 +288,9 @@ def _config_yml(title: str, author: str) -> str:
         "mathjax2_config": _mathjax2_config(),
         "html_static_path": [_STAGE_STATIC],
         "myst_update_mathjax": False,
+        "myst_dmath_double_inline": True,
+        # Slug anchors for headings, so README-style links like (#make-targets) resolve.
+        "myst_heading_anchors": 4,
         # myst-nb would otherwise load require.js and the widget manager from a CDN.
         "nb_ipywidgets_js": {},
         "html_show_copyright": False,
@@ -304,8 +307,8 @@ def _config_yml(title: str, author: str) -> str:
         "execute:",
         "  execute_notebooks: \"off\"",
         "parse:",
-        "  myst_enable_extensions: [amsmath, dollarmath, colon_fence]",
-        "  myst_dmath_double_inline: true",
+        # html_image: <img> tags in the README become images Sphinx copies into the book.
+        "  myst_enable_extensions: [amsmath, dollarmath, colon_fence, html_image]",
         "html:",
         '  favicon: ""',
         "  use_edit_page_button: false",
@@ -484,7 +487,7 @@ def build_book(executed_dir, out_dir, title: str = "DHC reproducible study", *,
     stage.mkdir(parents=True)
     shutil.copytree(mathjax_source(), stage / _STAGE_STATIC / Path(MATHJAX_DIR).name)
 
-    docs = {readme: "intro"}
+    docs = {readme: "intro", (ROOT / "README.md").resolve(): "intro"}
     for p in paths:
         docs[p.resolve()] = p.stem
         docs[(source_dir / p.name).resolve()] = p.stem
@@ -511,7 +514,7 @@ def build_book(executed_dir, out_dir, title: str = "DHC reproducible study", *,
     if proc.returncode != 0 or not (html_dir / "intro.html").exists():
         raise RuntimeError(f"jupyter-book build failed (exit {proc.returncode}); "
                            f"log in {stage / 'build.log'}:\n{log[-4000:]}")
-    for line in log.splitlines():
+    for line in re.sub(r"\x1b\[[0-9;]*m", "", log).splitlines():
         if "WARNING" in line or "ERROR" in line:
             warnings.warn(f"book: jupyter-book: {line.strip()}", stacklevel=2)
     _replace_dir(html_dir, out_dir)
