@@ -1,0 +1,298 @@
+r"""Low-level controllers of the planar-quadrotor study: SFC, linear MPC (OSQP), MRAC.
+
+Every controller is a small object with one verb, ``step(x, r) -> u``: ``x`` is the measured
+state (N, 6) of N trials run side by side, ``r`` the state reference (N, 6) or (6,), ``u`` the
+deviation input :math:`[u_1 - m_{ff} g, u_2]` (N, 2). After each step the attribute ``m_ff``
+holds the mass the controller used for gravity compensation (nominal except for MRAC), which
+the plant needs to apply the physical thrust. Controllers know only nominal parameters.
+"""
+from __future__ import annotations
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+import control
+
+from ._checks import as_finite_array, check_int, check_positive
+from .plants import G, IXX_NOM, M_NOM, continuous_model, discretize
+
+__all__ = ["PAPER_POLES", "PAPER_KP", "DEFAULT_Q", "DEFAULT_R", "sfc_gain", "SFC", "MPC", "MRAC",
+           "condensed_mpc"]
+
+#: Discrete closed-loop poles of the paper's SFC.
+PAPER_POLES = (0.9, 0.8, -0.9, -0.8, 0.95, -0.95)
+#: The gain printed in the paper (4 decimals), for comparison only.
+PAPER_KP = np.array([[-0.0001, -0.0243, -0.0008, 0.0012, 0.0, 0.0149],
+                     [-0.0000, -0.0000, -0.0000, -0.0000, 0.0, -0.0000]])
+#: Default MPC state weights on [y, z, phi, ydot, zdot, phidot] (the paper gives none).
+DEFAULT_Q = (1.0, 1.0, 0.1, 0.1, 0.1, 0.001)
+#: Default MPC input weights on the *normalised* inputs (u1/m0 in m/s^2, u2/Ixx0 in rad/s^2).
+DEFAULT_R = (1e-4, 1e-4)
+
+
+def sfc_gain(dt: float = 0.05, poles=PAPER_POLES, m: float = M_NOM, Ixx: float = IXX_NOM):
+    """Pole-placement gain ``K`` (u = -K (x - x_ref)) for the ZOH model at ``dt`` (python-control ``place``)."""
+    A, B = continuous_model(m, Ixx)
+    Ad, Bd = discretize(A, B, dt)
+    return np.asarray(control.place(Ad, Bd, list(poles)))
+
+
+class SFC:
+    r"""State feedback :math:`u = -K(x - x_{ref})` with poles placed at ``poles``.
+
+    Tracking structure: the set point :math:`x_{ref} = [y_d, z_d, 0, 0, 0, 0]` is an equilibrium
+    of the hover model with :math:`u = 0` (thrust = nominal weight), so state-reference feedback
+    plus the nominal hover thrust :math:`m_0 g` is the whole feedforward. With the true mass
+    different, the hover thrust is wrong and a steady-state z error remains.
+    """
+
+    def __init__(self, dt: float = 0.05, poles=PAPER_POLES):
+        self.dt = check_positive("dt", dt)
+        self.K = sfc_gain(dt, poles)
+        self.m_ff = M_NOM
+
+    def step(self, x, r):
+        return -(np.asarray(x) - r) @ self.K.T
+
+
+def condensed_mpc(dt: float, horizon: int, control_horizon: int, Q, R):
+    r"""Condensed prediction matrices of the MPC in normalised inputs :math:`w = u / [m_0, I_0]`.
+
+    Returns ``Phi`` (6N, 6), ``Gamma`` (6N, 2Nc), ``Qbar`` (6N,) diagonal, ``Rbar`` (2Nc,) diagonal,
+    with :math:`X = \Phi x_0 + \Gamma W`, inputs held after the ``control_horizon``-th move.
+    """
+    A, B = continuous_model(M_NOM, IXX_NOM)
+    Ad, Bd = discretize(A, B, dt)
+    Bw = Bd @ np.diag([M_NOM, IXX_NOM])
+    N, Nc = horizon, control_horizon
+    Phi = np.zeros((6 * N, 6))
+    Gam = np.zeros((6 * N, 2 * Nc))
+    Ap = np.eye(6)
+    powers = [np.eye(6)]
+    for i in range(1, N + 1):
+        Ap = Ad @ Ap
+        powers.append(Ap)
+        Phi[6 * (i - 1):6 * i] = Ap
+    for i in range(1, N + 1):           # x_i = A^i x0 + sum_{j<i} A^{i-1-j} Bw w_{min(j, Nc-1)}
+        for j in range(i):
+            c = min(j, Nc - 1)
+            Gam[6 * (i - 1):6 * i, 2 * c:2 * c + 2] += powers[i - 1 - j] @ Bw
+    Qbar = np.tile(np.asarray(Q, float), N)
+    Rbar = np.tile(np.asarray(R, float), Nc)
+    return Phi, Gam, Qbar, Rbar
+
+
+class MPC:
+    r"""Linear MPC on the nominal hover model, condensed QP solved with OSQP (or exactly, batched).
+
+    .. math::
+        \min_{w_0, w_1}\; \sum_{i=1}^{N} \|x_i - x_{ref}\|_Q^2 + \sum_{j=0}^{N_c-1} \|w_j / s\|_R^2
+        \quad\text{s.t.}\quad |\phi_i| \le \bar\phi,\; i = 1..N,
+
+    with the model's inputs held after the ``control_horizon``-th move, normalised inputs
+    :math:`w = s\odot u / [m_0, I_0]` and :math:`s = [m_0/\hat m, I_0/\hat I_{xx}]` (1 for the
+    nominal model; MRAC passes its estimates). In :math:`w` the prediction does not depend on
+    :math:`s`; only the input weight does. Decision vector: :math:`2 N_c` (= 4) numbers.
+
+    Parameters
+    ----------
+    dt : float, default 0.05
+    horizon : int, default 10
+        Prediction horizon N (paper: 10).
+    control_horizon : int, default 2
+        Control horizon :math:`N_c \le N` (paper: 2).
+    Q : sequence of 6 floats, default :data:`DEFAULT_Q`
+    R : sequence of 2 floats, default :data:`DEFAULT_R` (on the normalised inputs).
+    pitch_bound : float, default pi/2
+        :math:`\bar\phi` (paper: pitch in :math:`[-\pi/2, \pi/2]`).
+    eps : float, default 1e-7
+        OSQP absolute and relative tolerances (solutions are polished).
+
+    Notes
+    -----
+    Single trial, ``step(x (6,), r)``: the QP is set up once; each step updates only
+    ``q, l, u`` and solves warm-started (the benchmarked path). Batched ``step(x (N, 6), r)``:
+    the unconstrained minimiser is computed for all trials at once by one Cholesky solve;
+    trials whose predicted pitch violates the bound are re-solved with OSQP one by one, so the
+    result is the exact QP solution for every trial. A QP that OSQP fails to solve (status not
+    ``solved``) holds that trial's previous input; ``n_failed`` counts these and
+    ``last_status`` keeps the status string.
+    """
+
+    def __init__(self, dt: float = 0.05, horizon: int = 10, control_horizon: int = 2, Q=DEFAULT_Q,
+                 R=DEFAULT_R, pitch_bound: float = np.pi / 2, eps: float = 1e-7):
+        self.dt = check_positive("dt", dt)
+        self.horizon = check_int("horizon", horizon, minimum=1)
+        self.control_horizon = check_int("control_horizon", control_horizon, minimum=1)
+        if self.control_horizon > self.horizon:
+            raise ValueError(f"control_horizon must be in [1, horizon={self.horizon}]; got {self.control_horizon}")
+        Q = as_finite_array("Q", Q, ndim=1)
+        R = as_finite_array("R", R, ndim=1)
+        if Q.shape != (6,) or np.any(Q < 0):
+            raise ValueError(f"Q must be 6 non-negative weights; got {Q.tolist()}")
+        if R.shape != (2,) or np.any(R <= 0):
+            raise ValueError(f"R must be 2 positive weights; got {R.tolist()}")
+        self.pitch_bound = check_positive("pitch_bound", pitch_bound)
+        self.Q, self.R = Q, R
+        self.Phi, self.Gam, self.Qbar, self.Rbar = condensed_mpc(dt, self.horizon, self.control_horizon, Q, R)
+        nv = self.Gam.shape[1]
+        self.nv = nv
+        self.H0 = self.Gam.T @ (self.Qbar[:, None] * self.Gam)       # Gamma^T Qbar Gamma
+        self.F = self.Gam.T * self.Qbar                              # Gamma^T Qbar, (nv, 6N)
+        self.Cphi = self.Gam[2::6]                                   # pitch rows, (N, nv)
+        self.Phiphi = self.Phi[2::6]                                 # (N, 6)
+        self.D = np.array([M_NOM, IXX_NOM])
+        self.eps = float(eps)
+        self._osqp = None
+        self._P_scale = None
+        self.n_failed = 0
+        self.n_constrained = 0
+        self.last_status = "none"
+        self.m_ff = M_NOM
+        self._u_last = None
+
+    # ------------------------------------------------------------------ QP data
+    def P(self, scale=None):
+        """Hessian ``2 (Gamma^T Qbar Gamma + Rbar / s^2)`` for one scale (2,) (or nominal)."""
+        s = np.ones(2) if scale is None else np.asarray(scale, float)
+        return 2.0 * (self.H0 + np.diag(self.Rbar / np.tile(s, self.control_horizon) ** 2))
+
+    def qlu(self, x, r):
+        """Linear term and constraint bounds for one state ``x`` (6,) and reference ``r`` (6,)."""
+        e = self.Phi @ x - np.tile(r, self.horizon)
+        q = 2.0 * self.F @ e
+        pp = self.Phiphi @ x
+        return q, -self.pitch_bound - pp, self.pitch_bound - pp
+
+    def _setup(self, scale):
+        P = sp.csc_matrix(np.triu(self.P(scale)))
+        q, l, u = self.qlu(np.zeros(6), np.zeros(6))
+        self._osqp = osqp.OSQP()
+        self._osqp.setup(P, q, sp.csc_matrix(self.Cphi), l, u, verbose=False, eps_abs=self.eps,
+                         eps_rel=self.eps, polishing=True, warm_starting=True, max_iter=10000)
+        self._P_scale = None if scale is None else np.array(scale, float)
+        self._Ptriu_idx = np.triu_indices(self.nv)
+
+    def _solve_one(self, x, r, scale=None):
+        """OSQP solve for one trial; returns (w or None, status)."""
+        if self._osqp is None:
+            self._setup(scale)
+        elif not (scale is None and self._P_scale is None) and not (
+                scale is not None and self._P_scale is not None and np.array_equal(scale, self._P_scale)):
+            Pt = np.triu(self.P(scale))
+            self._osqp.update(Px=sp.csc_matrix(Pt).data)
+            self._P_scale = None if scale is None else np.array(scale, float)
+        q, l, u = self.qlu(x, r)
+        self._osqp.update(q=q, l=l, u=u)
+        res = self._osqp.solve(raise_error=False)
+        status = res.info.status
+        self.last_status = status
+        if status != "solved":
+            return None, status
+        return res.x, status
+
+    # ------------------------------------------------------------------ step
+    def step(self, x, r, scale=None):
+        """One MPC step. ``x`` (6,) or (N, 6); ``r`` (6,) or (N, 6); ``scale`` None, (2,) or (N, 2)."""
+        x = np.asarray(x, float)
+        if x.ndim == 1:
+            w, status = self._solve_one(x, np.asarray(r, float), scale)
+            if w is None:
+                self.n_failed += 1
+                u = np.zeros(2) if self._u_last is None else self._u_last
+            else:
+                s = np.ones(2) if scale is None else np.asarray(scale, float)
+                u = w[:2] * self.D / s
+            self._u_last = u
+            return u
+        return self._step_batch(x, r, scale)
+
+    def _step_batch(self, x, r, scale):
+        N = x.shape[0]
+        r = np.broadcast_to(np.asarray(r, float), (N, 6))
+        finite = np.all(np.isfinite(x), axis=1)
+        xs = np.where(finite[:, None], x, 0.0)
+        e = xs @ self.Phi.T - np.tile(r, self.horizon)         # (N, 6N)
+        q = 2.0 * e @ self.F.T                                  # (N, nv)
+        if scale is None:
+            if not hasattr(self, "_chol0"):
+                self._chol0 = np.linalg.cholesky(self.P())
+            L = self._chol0
+            y = np.linalg.solve(L, -q.T)
+            w = np.linalg.solve(L.T, y).T
+            s = np.ones((N, 2))
+        else:
+            s = np.broadcast_to(np.asarray(scale, float), (N, 2))
+            Ps = 2.0 * (self.H0[None] + np.einsum("ni,ij->nij", self.Rbar / np.tile(s, self.control_horizon) ** 2,
+                                                  np.eye(self.nv)))
+            w = np.linalg.solve(Ps, -q[..., None])[..., 0]
+        pitch = xs @ self.Phiphi.T + w @ self.Cphi.T            # predicted pitch (N, horizon)
+        viol = finite & np.any(np.abs(pitch) > self.pitch_bound, axis=1)
+        if np.any(viol):
+            if self._u_last is None or self._u_last.shape != (N, 2):
+                self._u_last = np.zeros((N, 2))
+            for i in np.flatnonzero(viol):
+                wi, status = self._solve_one(xs[i], r[i], None if scale is None else s[i])
+                self.n_constrained += 1
+                if wi is None:
+                    self.n_failed += 1
+                    w[i] = np.concatenate([self._u_last[i] * s[i] / self.D, np.zeros(self.nv - 2)])
+                else:
+                    w[i] = wi
+        u = w[:, :2] * self.D / s
+        u[~finite] = np.nan
+        self._u_last = u.copy()
+        return u
+
+
+class MRAC:
+    r"""The paper's MRAC: MPC whose model parameters :math:`\hat m, \hat I_{xx}` are adapted online.
+
+    Adaptation (paper), integrated with forward Euler at the sample time:
+
+    .. math::
+        \dot{\hat m} = a_1 (y_d - y) + b_1 (z_d - z),\qquad
+        \dot{\hat I}_{xx} = a_2 (y_d - y) + b_2 (z_d - z),
+
+    :math:`a_1 = b_1 = 0.1`, :math:`a_2 = b_2 = 10^{-4}`. The reference model (our choice; the
+    paper only says it has "the same reference input") is the nominal closed loop: the nominal
+    linear plant driven by the same MPC with nominal parameters and the same set point, so
+    :math:`y_d, z_d` are what the MPC would achieve if the parameters were right. The adapted
+    :math:`\hat m` is used both in the MPC's model and in the hover thrust :math:`\hat m g`
+    (that is what lets the rule remove the thrust bias). Estimates are floored at
+    ``floor`` x nominal so the model stays physical.
+    """
+
+    def __init__(self, mpc: MPC, n_trials: int, dt: float | None = None, a1: float = 0.1, b1: float = 0.1,
+                 a2: float = 1e-4, b2: float = 1e-4, floor: float = 0.1):
+        self.mpc = mpc
+        self.ref_mpc = MPC(mpc.dt, mpc.horizon, mpc.control_horizon, mpc.Q, mpc.R, mpc.pitch_bound, mpc.eps)
+        self.dt = mpc.dt if dt is None else check_positive("dt", dt)
+        self.a1, self.b1, self.a2, self.b2 = (float(v) for v in (a1, b1, a2, b2))
+        self.floor = check_positive("floor", floor)
+        n = check_int("n_trials", n_trials, minimum=1)
+        self.m_hat = np.full(n, M_NOM)
+        self.I_hat = np.full(n, IXX_NOM)
+        A, B = continuous_model()
+        self.Ad, self.Bd = discretize(A, B, self.dt)
+        self.xm = None
+        self.m_ff = self.m_hat.copy()
+
+    def step(self, x, r):
+        x = np.asarray(x, float)
+        if self.xm is None:
+            self.xm = np.zeros((1, 6)) + x[:1] * 0 + np.nanmean(np.where(np.isfinite(x), x, np.nan), axis=0)
+        ey = self.xm[:, 0] - x[:, 0]
+        ez = self.xm[:, 1] - x[:, 1]
+        scale = np.stack([M_NOM / self.m_hat, IXX_NOM / self.I_hat], axis=-1)
+        u = self.mpc.step(x, r, scale=scale)
+        self.m_ff = self.m_hat.copy()
+        um = self.ref_mpc.step(self.xm, np.atleast_2d(r)[:1])
+        self.xm = self.xm @ self.Ad.T + um @ self.Bd.T
+        with np.errstate(invalid="ignore"):
+            m_new = self.m_hat + self.dt * (self.a1 * ey + self.b1 * ez)
+            I_new = self.I_hat + self.dt * (self.a2 * ey + self.b2 * ez)
+        ok = np.isfinite(m_new) & np.isfinite(I_new)
+        self.m_hat = np.where(ok, np.maximum(m_new, self.floor * M_NOM), self.m_hat)
+        self.I_hat = np.where(ok, np.maximum(I_new, self.floor * IXX_NOM), self.I_hat)
+        return u

@@ -1,0 +1,400 @@
+r"""Data-driven Hierarchical Control (DHC): an outer loop that refines the reference given to an
+existing low-level controller, from a model identified online with DMDc (paper, Algorithm 1).
+
+Contract (shared with the ground-effect study)::
+
+    dhc = DHC(n_ref, n_state, variant="DHC", batch_shape=(), **options)
+    r_hat = dhc.step(r_next, x)     # once per outer-loop period
+
+``r_next`` (batch_shape + (n_ref,)) is the desired reference for the coming period, ``x``
+(batch_shape + (n_state,)) the latest measured state; the refined reference is returned. The
+call never raises on divergence: non-finite data are skipped, a model that fails a guard is not
+adopted, and the instance falls back to ``r_next`` (flags in ``diverged`` / ``active``).
+``batch_shape`` runs independent instances side by side; every operation is per instance, so a
+batched run equals the per-instance runs.
+
+Time indexing used here. At call ``t`` the returned :math:`\hat r_t` is applied during period
+``t`` and produces the state :math:`x_{t+1}` that the next call receives.
+
+Models (option ``model``)
+-------------------------
+``"inverse"`` (the paper's): identify :math:`\hat r_{j} \approx \hat A \hat r_{j-1} + \hat B x + \hat c`
+and refine :math:`\hat r_t = \hat A \hat r_{t-1} + \hat B\, \bar r_t + \hat c`, where
+:math:`\bar r_t` is ``r_next`` embedded in state space (components ``output_index``, zeros
+elsewhere). The state in the regression is :math:`x_{j}` for ``x_index="k"`` (the text: the
+state at the same time as :math:`\hat r_{j-1}`, i.e. produced by it) or :math:`x_{j+1}` for
+``x_index="k+1"`` (the state produced by :math:`\hat r_j`: the regression is then an inverse
+of the closed loop, which is what substituting the desired :math:`r` for :math:`x` needs).
+
+``"forward"``: identify the closed loop forward, :math:`x_{t} \approx F x_{t-1} + G \hat r_{t-1} + c`,
+and invert its steady state: :math:`x_{ss} = (I - F)^{-1}(G \hat r + c)`, so with
+:math:`S` selecting ``output_index``, :math:`H = S(I-F)^{-1}G` and
+
+.. math::
+    \hat r^\star = H^{-1}\big(r - S (I - F)^{-1} c\big),\qquad
+    \hat r_t = (1-\alpha)\hat r_{t-1} + \alpha \hat r^\star ,
+
+which is the paper's refinement form with :math:`\hat A = (1-\alpha) I`,
+:math:`\hat B = \alpha H^{-1}` acting on :math:`r` and an affine term.
+
+Estimation is exact least squares on all data (square-root information form: a batched QR
+update per step, with optional exponential forgetting and ridge regularisation); the
+initialisation fit uses :func:`dhc_study.dmdc.dmdc` and :func:`dhc_study.dmdc.has_full_rank`.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ._checks import check_choice, check_int, check_positive, check_probability
+from .dmdc import dmdc, has_full_rank
+
+__all__ = ["DHC", "VARIANTS"]
+
+#: Option defaults of each named variant (any option can still be overridden by keyword).
+VARIANTS = {
+    # Algorithm 1 read literally: r_hat_i = r_i during initialisation (no excitation), inverse
+    # model with x at the time of r_hat_k, no affine term, all data, the rank check gates every
+    # fit including the initial one. With a constant set point Omega is rank deficient: the
+    # model never starts and DHC-paper equals its low-level controller.
+    "paper": dict(init_factor=1, model="inverse", x_index="k", excitation=0.0, affine=False, forgetting=1.0,
+                  regularization=0.0, init_rank_check=True, rank_check=True, rho_max=np.inf,
+                  smoothing=1.0, max_correction=None),
+    # The other literal reading: the initial fit is DMDc's pseudo-inverse (minimum-norm), used
+    # even though Omega is rank deficient; the loop keeps the rank check.
+    "paper-pinv": dict(init_factor=1, model="inverse", x_index="k", excitation=0.0, affine=False, forgetting=1.0,
+                       regularization=0.0, init_rank_check=False, rank_check=True, rho_max=np.inf,
+                       smoothing=1.0, max_correction=None),
+    # The paper's inverse regression with the repairs: excitation, x_{k+1}, affine term, guard.
+    "inverse": dict(init_factor=4, model="inverse", x_index="k+1", excitation=0.05, affine=True, forgetting=1.0,
+                    regularization=0.0, init_rank_check=True, rank_check=True, rho_max=0.99,
+                    smoothing=1.0, max_correction=None),
+    # Recommended: forward closed-loop model, inverted at steady state.
+    "DHC": dict(init_factor=4, model="forward", x_index="k+1", excitation=0.05, affine=True, forgetting=1.0,
+                regularization=0.0, init_rank_check=True, rank_check=True, rho_max=0.999,
+                smoothing=1.0, max_correction=None),
+}
+
+
+class _SqrtLS:
+    """Batched least squares ``y ~ G phi`` in square-root information form.
+
+    Keeps ``W = [R | Z]`` (q x (q+p)) with ``R^T R = sum lambda^age phi phi^T + reg I`` and
+    ``R^T Z = sum lambda^age phi y^T``; each update is one QR of ``[sqrt(lambda) W; phi^T y^T]``.
+    """
+
+    def __init__(self, batch, q, p, forgetting, regularization):
+        self.q, self.p = q, p
+        self.W = np.zeros(batch + (q, q + p))
+        if regularization > 0:
+            self.W[..., :q, :q] = np.sqrt(regularization) * np.eye(q)
+        self.lam = forgetting
+
+    def update(self, phi, y, mask):
+        row = np.concatenate([phi, y], axis=-1)[..., None, :]
+        M = np.concatenate([np.sqrt(self.lam) * self.W, row], axis=-2)
+        Rn = np.linalg.qr(M, mode="r")[..., :self.q, :]
+        self.W = np.where(mask[..., None, None], Rn, self.W)
+
+    def solve(self, rtol):
+        """Minimum-norm solution G (..., p, q) and full-rank flags (...)."""
+        R = self.W[..., :, :self.q]
+        Z = self.W[..., :, self.q:]
+        U, s, Vh = np.linalg.svd(R)
+        keep = s > rtol * np.maximum(s[..., :1], np.finfo(float).tiny)
+        sinv = np.where(keep, 1.0 / np.where(keep, s, 1.0), 0.0)
+        Gt = np.swapaxes(Vh, -1, -2) @ (sinv[..., :, None] * (np.swapaxes(U, -1, -2) @ Z))
+        return np.swapaxes(Gt, -1, -2), np.all(keep, axis=-1)
+
+
+class DHC:
+    r"""DHC outer loop (Algorithm 1) in several variants; see the module docstring.
+
+    Parameters
+    ----------
+    n_ref : int
+        Reference dimension (e.g. 2 for the planar set point [y, z]).
+    n_state : int
+        Measured-state dimension.
+    variant : {"DHC", "paper", "paper-pinv", "inverse"}, default "DHC"
+        Named option set (:data:`VARIANTS`); keywords below override it.
+    batch_shape : tuple of int, default ()
+        Independent instances run side by side.
+    model : {"forward", "inverse"}
+        Identified model (module docstring). "DHC": forward; paper variants: inverse.
+    x_index : {"k", "k+1"}
+        Inverse model only: which state enters the regression. Paper: "k"; "inverse": "k+1".
+    excitation : float
+        Amplitude (reference units) of a +-1 pseudo-random binary sequence added to the
+        reference during the initialisation periods only; 0 reproduces :math:`\hat r_i = r_i`.
+        Needed because a constant set point makes :math:`\Omega` rank deficient. "DHC": 0.05.
+    excitation_seed : int, default 0
+        Seed of that sequence (the same sequence for every instance, so batch = per instance).
+    init_factor : int
+        Default initialisation length M = init_factor * q + 1 periods, q the number of
+        regressors. Paper: 1 (M = m + n + 1, an exactly determined fit). "DHC": 4, because the
+        low-level loop is only piecewise affine (the MPC's pitch constraint is active early in
+        the transient) and an exactly determined fit interpolates those samples; an
+        over-determined initialisation averages them out (see the notebook's ablation).
+    n_init : int, optional
+        Initialisation length M (periods), overriding ``init_factor``.
+    affine : bool
+        Append a constant regressor (captures offsets such as the thrust bias).
+    forgetting : float in (0, 1]
+        Exponential forgetting of old data (1 = all data, as the paper).
+    regularization : float >= 0
+        Ridge term added to the information matrix (0 = plain least squares).
+    init_rank_check : bool
+        Require full rank of :math:`\Omega` for the initial fit (True) or use the
+        minimum-norm pseudo-inverse fit anyway (False, "paper-pinv").
+    rank_check : bool
+        After initialisation, adopt a refit only if :math:`\Omega` has full rank (Algorithm 1);
+        otherwise keep the previous model.
+    rho_max : float
+        Guard: a model is adopted only if the spectral radius of :math:`\hat A` (inverse) or
+        :math:`\hat F` (forward) is below ``rho_max`` (inf = no guard, as the paper).
+    smoothing : float in (0, 1]
+        :math:`\alpha` of the forward refinement (1 = jump to the steady-state solution).
+    max_correction : float, optional
+        Clip :math:`|\hat r - r|` elementwise to this bound (None = no clip).
+    output_index : sequence of int, optional
+        Components of ``x`` that the reference refers to (default ``range(n_ref)``).
+    rtol : float, default 1e-10
+        Relative singular-value tolerance of the rank check.
+    cond_max : float, default 1e8
+        Forward model: the steady-state gain H must have condition number below this.
+
+    Attributes
+    ----------
+    active : ndarray of bool, shape batch_shape
+        True where an identified model is in use.
+    A_hat, B_hat, c_hat : ndarray
+        Refinement operators :math:`\hat r_t = \hat A \hat r_{t-1} + \hat B r_t + \hat c` in
+        reference coordinates (inverse model: :math:`\hat B` is the identified state matrix
+        restricted to ``output_index``). NaN where no model is in use.
+    F_hat, G_hat : ndarray
+        Forward model only: the identified closed loop.
+    diverged : ndarray of bool
+        Instances that received non-finite data (they pass ``r_next`` through from then on).
+    n_rejected : ndarray of int
+        Refits rejected by the rank check or a guard.
+    """
+
+    def __init__(self, n_ref: int, n_state: int, variant: str = "DHC", batch_shape=(), **options):
+        self.variant = check_choice("variant", variant, tuple(VARIANTS))
+        opts = dict(VARIANTS[variant])
+        opts.update(excitation_seed=0, n_init=None, output_index=None, rtol=1e-10, cond_max=1e8)
+        unknown = set(options) - set(opts)
+        if unknown:
+            raise ValueError(f"unknown DHC option(s) {sorted(unknown)}; accepted: {sorted(opts)}")
+        opts.update(options)
+        self.n_ref = check_int("n_ref", n_ref, minimum=1)
+        self.n_state = check_int("n_state", n_state, minimum=1)
+        self.batch_shape = tuple(int(b) for b in batch_shape)
+        self.model = check_choice("model", opts["model"], ("forward", "inverse"))
+        self.x_index = check_choice("x_index", opts["x_index"], ("k", "k+1"))
+        self.excitation = check_positive("excitation", opts["excitation"], allow_zero=True)
+        self.affine = bool(opts["affine"])
+        self.forgetting = check_probability("forgetting", opts["forgetting"])
+        self.regularization = check_positive("regularization", opts["regularization"], allow_zero=True)
+        self.init_rank_check = bool(opts["init_rank_check"])
+        self.rank_check = bool(opts["rank_check"])
+        self.rho_max = float(opts["rho_max"])
+        if not self.rho_max > 0:
+            raise ValueError(f"rho_max must be > 0 (inf disables the guard); got {self.rho_max}")
+        self.smoothing = check_probability("smoothing", opts["smoothing"])
+        mc = opts["max_correction"]
+        self.max_correction = None if mc is None else check_positive("max_correction", mc)
+        self.rtol = check_positive("rtol", opts["rtol"])
+        self.cond_max = check_positive("cond_max", opts["cond_max"])
+        oi = range(n_ref) if opts["output_index"] is None else opts["output_index"]
+        self.output_index = np.array([check_int("output_index", i, minimum=0, maximum=n_state - 1) for i in oi])
+        if self.output_index.shape != (n_ref,):
+            raise ValueError(f"output_index must list n_ref={n_ref} state indices; got {list(oi)}")
+        nr, nx = self.n_ref, self.n_state
+        if self.model == "forward":
+            self.q, self.p = nx + nr + int(self.affine), nx
+        else:
+            self.q, self.p = nr + nx + int(self.affine), nr
+        f = check_int("init_factor", opts["init_factor"], minimum=1)
+        M = f * self.q + 1 if opts["n_init"] is None else opts["n_init"]
+        self.n_init = check_int("n_init", M, minimum=2)
+        rng = np.random.default_rng(check_int("excitation_seed", opts["excitation_seed"], minimum=0))
+        self._prbs = rng.choice([-1.0, 1.0], size=(self.n_init + 1, nr))
+        self.options = opts
+        b = self.batch_shape
+        self._ls = _SqrtLS(b, self.q, self.p, self.forgetting, self.regularization)
+        self._X, self._U, self._Y = [], [], []   # initialisation data (for the dmdc() fit)
+        self.t = 0
+        self.n_data = np.zeros(b, int)
+        self.active = np.zeros(b, bool)
+        self.diverged = np.zeros(b, bool)
+        self.n_rejected = np.zeros(b, int)
+        self.A_hat = np.full(b + (nr, nr), np.nan)
+        self.B_hat = np.full(b + (nr, nr), np.nan)
+        self.c_hat = np.full(b + (nr,), np.nan)
+        self.G_full = np.full(b + (self.p, self.q), np.nan)   # identified regression operator
+        self._x_prev = None
+        self._r_prev = None    # r_hat_{t-1}
+        self._r_prev2 = None   # r_hat_{t-2}
+        self._x_prev2 = None
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def F_hat(self):
+        return self.G_full[..., :, :self.n_state] if self.model == "forward" else None
+
+    @property
+    def G_hat(self):
+        return self.G_full[..., :, self.n_state:self.n_state + self.n_ref] if self.model == "forward" else None
+
+    def _embed(self, r):
+        xr = np.zeros(r.shape[:-1] + (self.n_state,))
+        xr[..., self.output_index] = r
+        return xr
+
+    def _regression(self, x):
+        """(phi, y, available) for the newest data triple at the current call, or None."""
+        one = np.ones(x.shape[:-1] + (1,))
+        if self.model == "forward":
+            if self._x_prev is None:
+                return None
+            parts = [self._x_prev, self._r_prev] + ([one] if self.affine else [])
+            return np.concatenate(parts, axis=-1), x
+        if self._r_prev2 is None:
+            return None
+        xs = x if self.x_index == "k+1" else self._x_prev
+        parts = [self._r_prev2, xs] + ([one] if self.affine else [])
+        return np.concatenate(parts, axis=-1), self._r_prev
+
+    def _operators(self, G):
+        """Refinement operators (A, B, c) and the guard verdict from a regression operator G."""
+        nr, nx = self.n_ref, self.n_state
+        b = G.shape[:-2]
+        with np.errstate(all="ignore"):
+            if self.model == "inverse":
+                A = G[..., :, :nr]
+                Bx = G[..., :, nr:nr + nx]
+                B = Bx[..., :, self.output_index]
+                c = G[..., :, -1] if self.affine else np.zeros(b + (nr,))
+                rho = np.max(np.abs(np.linalg.eigvals(np.nan_to_num(A))), axis=-1)
+                ok = np.all(np.isfinite(G), axis=(-2, -1)) & (rho < self.rho_max)
+                return A, B, c, ok
+            F = G[..., :, :nx]
+            Gr = G[..., :, nx:nx + nr]
+            cf = G[..., :, -1] if self.affine else np.zeros(b + (nx,))
+            Fn = np.nan_to_num(F)
+            rho = np.max(np.abs(np.linalg.eigvals(Fn)), axis=-1)
+            ok = np.all(np.isfinite(G), axis=(-2, -1)) & (rho < min(self.rho_max, 1.0))
+            IF = np.eye(nx) - Fn
+            IF = np.where(ok[..., None, None], IF, np.eye(nx))
+            Sinv = np.linalg.solve(IF, np.concatenate([np.nan_to_num(Gr), np.nan_to_num(cf)[..., None]], axis=-1))
+            H = Sinv[..., self.output_index, :nr]
+            h0 = Sinv[..., self.output_index, nr]
+            cond = np.linalg.cond(np.where(ok[..., None, None], H, np.eye(nr)))
+            ok &= cond < self.cond_max
+            Hinv = np.linalg.inv(np.where(ok[..., None, None], H, np.eye(nr)))
+            a = self.smoothing
+            A = np.broadcast_to((1 - a) * np.eye(nr), b + (nr, nr)).copy()
+            B = a * Hinv
+            c = -a * np.einsum("...ij,...j->...i", Hinv, h0)
+            return A, B, c, ok
+
+    def _adopt(self, G, full, gate):
+        """Adopt G where the rank (if ``gate``) and the guard pass; count rejections."""
+        A, B, c, ok = self._operators(G)
+        accept = ok & (np.asarray(full, bool) | (not gate)) & ~self.diverged
+        self.n_rejected += (~accept).astype(int)
+        m = accept
+        self.A_hat = np.where(m[..., None, None], A, self.A_hat)
+        self.B_hat = np.where(m[..., None, None], B, self.B_hat)
+        self.c_hat = np.where(m[..., None], c, self.c_hat)
+        self.G_full = np.where(m[..., None, None], G, self.G_full)
+        self.active |= m
+
+    # ------------------------------------------------------------------ step
+    def step(self, r_next, x):
+        """One outer-loop period: absorb the newest data, refit, and return the refined reference.
+
+        Parameters
+        ----------
+        r_next : array_like, shape batch_shape + (n_ref,)
+        x : array_like, shape batch_shape + (n_state,)
+
+        Returns
+        -------
+        r_hat : ndarray, shape batch_shape + (n_ref,)
+        """
+        b = self.batch_shape
+        r = np.broadcast_to(np.asarray(r_next, float), b + (self.n_ref,)).copy()
+        x = np.asarray(x, float)
+        if x.shape != b + (self.n_state,):
+            raise ValueError(f"x must have shape {b + (self.n_state,)}; got {x.shape}")
+        finite = np.all(np.isfinite(x), axis=-1) & np.all(np.isfinite(r), axis=-1)
+        self.diverged |= ~finite
+        xs = np.where(finite[..., None], x, 0.0)
+        reg = self._regression(xs)
+        if reg is not None:
+            phi, y = reg
+            good = ~self.diverged & np.all(np.isfinite(phi), axis=-1) & np.all(np.isfinite(y), axis=-1)
+            phi = np.where(good[..., None], phi, 0.0)
+            y = np.where(good[..., None], y, 0.0)
+            with np.errstate(all="ignore"):
+                self._ls.update(phi, y, good)
+            self.n_data += good.astype(int)
+            n_pairs = self.n_init - 1
+            if len(self._X) < n_pairs:
+                self._X.append(phi)
+                self._Y.append(y)
+            if len(self._X) == n_pairs and not getattr(self, "_initialised", False):
+                self._initialised = True
+                self._init_fit()
+            elif getattr(self, "_initialised", False):
+                G, full = self._ls.solve(self.rtol)
+                self._adopt(G, full, self.rank_check)
+        # ---- refinement
+        in_init = not getattr(self, "_initialised", False)
+        r_hat = r.copy()
+        if in_init and self.excitation > 0 and self.t < self._prbs.shape[0]:
+            r_hat = r + self.excitation * self._prbs[self.t]
+        use = self.active & ~self.diverged
+        if np.any(use):
+            with np.errstate(all="ignore"):
+                rp = self._r_prev if self._r_prev is not None else r
+                rr = (np.einsum("...ij,...j->...i", np.nan_to_num(self.A_hat), rp)
+                      + np.einsum("...ij,...j->...i", np.nan_to_num(self.B_hat), r) + np.nan_to_num(self.c_hat))
+                if self.max_correction is not None:
+                    rr = r + np.clip(rr - r, -self.max_correction, self.max_correction)
+            bad = ~np.all(np.isfinite(rr), axis=-1)
+            use = use & ~bad
+            self.diverged |= bad & self.active
+            r_hat = np.where(use[..., None], rr, r_hat)
+        # ---- history
+        self._r_prev2 = self._r_prev
+        self._x_prev2 = self._x_prev
+        self._r_prev = r_hat
+        self._x_prev = xs
+        self.t += 1
+        return r_hat
+
+    def _init_fit(self):
+        """Algorithm 1's initial fit from the M - 1 initialisation pairs (DMDc, batched)."""
+        Phi = np.stack(self._X, axis=-1)   # (..., q, k)
+        Y = np.stack(self._Y, axis=-1)     # (..., p, k)
+        if self.regularization > 0 or Phi.shape[-1] < self.q:
+            # Ridge prior, or fewer pairs than regressors: the (minimum-norm) square-root solution.
+            G, full = self._ls.solve(self.rtol)
+        else:
+            G, full = self._dmdc_fit(Phi, Y)
+        self._adopt(G, full, self.init_rank_check)
+
+    def _dmdc_fit(self, Phi, Y):
+        """Fit Y ~ G Phi with :func:`dmdc` (Phi split as [X; U] with X of p rows)."""
+        p = self.p
+        # DMDc's X is the block of the regressors that has the output's dimension: forward
+        # [x_{t-1}; r_hat_{t-1}; 1] -> X = x_{t-1}, U = [r_hat; 1]; inverse [r_hat_{t-2}; x; 1]
+        # -> X = r_hat_{t-2}, U = [x; 1] (the paper's "measured state as input").
+        X, U = Phi[..., :p, :], Phi[..., p:, :]
+        full = np.asarray(has_full_rank(X, U, self.rtol))
+        fit = dmdc(X, U, Y, rtol=self.rtol)
+        G = np.concatenate([fit.A, fit.B], axis=-1)
+        return G, np.broadcast_to(full, self.batch_shape)
