@@ -1,0 +1,422 @@
+r"""A Crazyflie 2.x rigid body with motor lag and per-rotor ground effect, vectorised over flights.
+
+Every array carries a leading *flight* axis of length ``N``: one call of
+:meth:`Crazyflie.step` advances ``N`` independent vehicles (different masses,
+ground-effect gains, controllers...) by one RK4 step. Sources for every number
+are in ``/work/shared/reference/crazyflie.md`` (the study's fact sheet); the
+choices it leaves open are parameters here and stated in their docstrings.
+
+Model
+-----
+State per flight (17 numbers): position :math:`p` (world, z up), velocity :math:`v`,
+unit quaternion :math:`q = (w, x, y, z)` body-to-world, body rates :math:`\omega`
+and the four motor thrusts :math:`T_i` (before ground effect).
+
+.. math::
+
+    \dot p = v,\quad
+    m\dot v = R\,e_3 \sum_i \rho_i T_i - m g e_3 + F_\text{drag},\quad
+    \dot q = \tfrac12 q \otimes (0, \omega),\quad
+    I\dot\omega = \tau - \omega\times I\omega,\quad
+    \dot T_i = (T_i^\text{cmd} - T_i)/\tau_m,
+
+with :math:`T_i^\text{cmd} = f(\text{PWM}_i)` (the Förster quadratic by default)
+and :math:`\rho_i \ge 1` the ground-effect ratio of rotor ``i``:
+
+.. math::
+
+    \rho_i = f_i\,\rho(z_i - h_o) + (1 - f_i)\,\rho(z_i), \qquad
+    \rho(z) = \Big[1 - k_\text{GE}\big(\tfrac{R}{4z}\big)^2
+              \tfrac{v_i^2}{v_i^2 + V^2}\Big]^{-1}
+
+(Cheeseman--Bennett with the forward-flight factor), where :math:`z_i` is the
+height of rotor ``i``'s hub, :math:`f_i` the fraction of its disk over the
+obstacle (a circular segment, so the effect switches on smoothly over
+:math:`\pm R` at an edge) and :math:`V` the horizontal speed. Because the force
+is applied per rotor, a vehicle half over the obstacle feels a pitching moment
+(partial ground effect).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ._checks import check_choice, check_positive
+
+__all__ = [
+    "GRAVITY", "AIR_DENSITY", "Vehicle", "Obstacle", "GroundEffect", "Crazyflie",
+    "pwm_to_thrust", "thrust_to_pwm", "disk_fraction_over", "ground_effect_ratio",
+    "quat_to_rotmat", "quat_to_euler_deg",
+]
+
+GRAVITY = 9.81  # m/s^2, as the firmware's GRAVITY_MAGNITUDE
+AIR_DENSITY = 1.225  # kg/m^3, sea-level ISA
+
+# Rotor layout of the CF2 X frame (body x forward, y left, z up): M1 front-right, M2 back-right,
+# M3 back-left, M4 front-left; yaw-torque sign per motor (M1, M3 one sense, M2, M4 the other).
+_MOTOR_XY = np.array([[1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]]) / np.sqrt(2.0)
+_YAW_SIGN = np.array([1.0, -1.0, 1.0, -1.0])
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """Physical parameters of the plant (nominal values; per-flight mass is an argument of :class:`Crazyflie`).
+
+    Parameters
+    ----------
+    mass : float, default 0.030
+        kg; the paper's nominal mass (fact sheet section 1).
+    inertia : tuple, default (1.43e-5, 1.43e-5, 2.89e-5)
+        kg m^2; the paper's I_xx and the UPenn flightsim set that matches it.
+    arm : float, default 0.046
+        m, centre to motor (92 mm between diagonal motors, FW ``platform_defaults_cf2.h``).
+    rotor_radius : float, default 0.023
+        m, the paper's r (GPD URDF: 0.0231348).
+    motor_tau : float, default 0.03
+        s, first-order lag of each motor's thrust. The fact sheet brackets 0.03-0.06 s; 0.03 s is
+        chosen (the 0.06 s INDI filter constant includes filtering, not only the motor).
+    torque_per_thrust : float, default 0.005964552
+        m, yaw torque per newton of thrust (FW ``platform_defaults``).
+    drag_xy, drag_z : float, default 9.1785e-7, 10.311e-7
+        kg/rad, body drag :math:`-k (\\sum\\omega_i) v` of GPD ``BaseAviary._drag``.
+    kf : float, default 2.88e-8
+        N/(rad/s)^2, used only to turn thrust into rotor speed for the drag term.
+    thrust_map : {"forster", "linear"}, default "forster"
+        ``"forster"``: 2.130295e-11 PWM^2 + 1.032633e-6 PWM + 5.48456e-4 N per motor (Förster 2015);
+        ``"linear"``: the 2020 battery-compensated map, 65536 counts <-> 60 g for four motors.
+    """
+
+    mass: float = 0.030
+    inertia: tuple = (1.43e-5, 1.43e-5, 2.89e-5)
+    arm: float = 0.046
+    rotor_radius: float = 0.023
+    motor_tau: float = 0.03
+    torque_per_thrust: float = 0.005964552
+    drag_xy: float = 9.1785e-7
+    drag_z: float = 10.311e-7
+    kf: float = 2.88e-8
+    thrust_map: str = "forster"
+
+    def __post_init__(self):
+        for name in ("mass", "arm", "rotor_radius", "motor_tau", "torque_per_thrust", "kf"):
+            check_positive(name, getattr(self, name))
+        for name in ("drag_xy", "drag_z"):
+            check_positive(name, getattr(self, name), allow_zero=True)
+        if len(self.inertia) != 3 or any(not np.isfinite(i) or i <= 0 for i in self.inertia):
+            raise ValueError(f"inertia must be three positive numbers (kg m^2); got {self.inertia!r}")
+        check_choice("thrust_map", self.thrust_map, ("forster", "linear"))
+
+    @property
+    def motor_xy(self) -> np.ndarray:
+        """(4, 2) body-frame x, y of the rotor hubs, m."""
+        return self.arm * _MOTOR_XY
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A box of height ``height`` under the flight line (the paper gives only its height).
+
+    Parameters
+    ----------
+    height : float, default 0.290
+        m, the paper's h_o.
+    x_start : float, default 0.7
+        m, where the box begins along the line (the line runs from x = 0 to 2.4 m, so the default
+        1.0 m box is centred on it). Not given by the paper.
+    length : float, default 1.0
+        m, along the line. Not given by the paper (fact sheet suggests 0.8-1.2 m).
+    width : float, default 0.6
+        m, across the line, centred on y = 0. Not given by the paper.
+    """
+
+    height: float = 0.290
+    x_start: float = 0.7
+    length: float = 1.0
+    width: float = 0.6
+
+    def __post_init__(self):
+        check_positive("obstacle height", self.height, allow_zero=True)
+        check_positive("obstacle length", self.length)
+        check_positive("obstacle width", self.width)
+        if not np.isfinite(self.x_start):
+            raise ValueError(f"obstacle x_start must be finite; got {self.x_start}")
+
+    @property
+    def x_end(self) -> float:
+        return self.x_start + self.length
+
+
+@dataclass(frozen=True)
+class GroundEffect:
+    """Per-rotor ground-effect model options.
+
+    Parameters
+    ----------
+    model : {"cheeseman-bennett", "none"}, default "cheeseman-bennett"
+    forward_flight : bool, default True
+        Multiply :math:`(R/4z)^2` by :math:`v_i^2/(v_i^2+V^2)` (fact sheet model 2).
+    z_min_r : float, default 0.5
+        Rotor heights are clipped at ``z_min_r * R`` (fact sheet).
+    max_term : float, default 0.75
+        The term :math:`k_{GE}(R/4z)^2(\\dots)` is clipped here (ratio at most 4), so that a large
+        ``k_ge`` near a surface cannot divide by zero. Inactive at the study's heights.
+    wake_skew : bool, default False
+        Shift each rotor's footprint aft by :math:`z V / v_i` (wake skew; a suggestion, no source).
+    """
+
+    model: str = "cheeseman-bennett"
+    forward_flight: bool = True
+    z_min_r: float = 0.5
+    max_term: float = 0.75
+    wake_skew: bool = False
+
+    def __post_init__(self):
+        check_choice("ground_effect model", self.model, ("cheeseman-bennett", "none"))
+        check_positive("z_min_r", self.z_min_r)
+        if not 0 < self.max_term < 1:
+            raise ValueError(f"max_term must be in (0, 1); got {self.max_term}")
+
+
+def pwm_to_thrust(pwm, thrust_map: str = "forster"):
+    """Per-motor thrust (N) of a PWM command (0-65535 counts)."""
+    pwm = np.clip(pwm, 0.0, 65535.0)
+    if thrust_map == "forster":
+        return 2.130295e-11 * pwm * pwm + 1.032633e-6 * pwm + 5.48456e-4
+    return pwm * (0.060 * GRAVITY / 4.0 / 65536.0)
+
+
+def thrust_to_pwm(thrust, thrust_map: str = "forster"):
+    """Inverse of :func:`pwm_to_thrust` (per motor, N -> counts), not clipped."""
+    thrust = np.asarray(thrust, float)
+    if thrust_map == "forster":
+        a, b, c = 2.130295e-11, 1.032633e-6, 5.48456e-4 - thrust
+        return (-b + np.sqrt(b * b - 4 * a * c)) / (2 * a)
+    return thrust / (0.060 * GRAVITY / 4.0 / 65536.0)
+
+
+def _inside_fraction(d):
+    """Fraction of a unit disk on the inner side of a line at signed distance ``d`` (radii) from its centre."""
+    d = np.clip(d, -1.0, 1.0)
+    return 1.0 - (np.arccos(d) - d * np.sqrt(1.0 - d * d)) / np.pi
+
+
+def disk_fraction_over(x, y, radius, obstacle: Obstacle):
+    """Fraction of a rotor disk centred at ``(x, y)`` that lies over the obstacle's top.
+
+    Exact for one edge (a circular segment); the box is treated as the product of the
+    fractions along x and along y, which is exact away from its corners.
+    """
+    fx = (_inside_fraction((x - obstacle.x_start) / radius)
+          + _inside_fraction((obstacle.x_end - x) / radius) - 1.0)
+    half = 0.5 * obstacle.width
+    fy = _inside_fraction((y + half) / radius) + _inside_fraction((half - y) / radius) - 1.0
+    return np.clip(fx, 0.0, 1.0) * np.clip(fy, 0.0, 1.0)
+
+
+def ground_effect_ratio(height, radius, k_ge=1.0, speed_factor=1.0, z_min_r=0.5, max_term=0.75):
+    r"""Cheeseman--Bennett thrust ratio :math:`1/(1 - k (R/4z)^2 s)` for a rotor ``height`` above a surface."""
+    z = np.maximum(height, z_min_r * radius)
+    term = np.minimum(k_ge * (radius / (4.0 * z)) ** 2 * speed_factor, max_term)
+    return 1.0 / (1.0 - term)
+
+
+def quat_to_rotmat(q):
+    """(N, 4) unit quaternions (w, x, y, z) -> (N, 3, 3) body-to-world rotation matrices."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    R = np.empty(q.shape[:1] + (3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - w * z)
+    R[:, 0, 2] = 2 * (x * z + w * y)
+    R[:, 1, 0] = 2 * (x * y + w * z)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - w * x)
+    R[:, 2, 0] = 2 * (x * z - w * y)
+    R[:, 2, 1] = 2 * (y * z + w * x)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def quat_to_euler_deg(q):
+    """(N, 4) quaternions -> (N, 3) roll, pitch, yaw in degrees (ZYX convention)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.degrees(np.stack([roll, pitch, yaw], axis=1))
+
+
+class Crazyflie:
+    """``N`` Crazyflies integrated side by side (RK4, default 1 kHz).
+
+    Parameters
+    ----------
+    n : int
+        Number of flights.
+    vehicle : Vehicle
+        Nominal parameters shared by all flights.
+    mass : array_like, shape (N,) or scalar, optional
+        Per-flight true mass (kg); default ``vehicle.mass``.
+    k_ge : array_like, shape (N,) or scalar, default 1.0
+        Per-flight ground-effect gain (1 = Cheeseman--Bennett; about 4 brackets GPD's model).
+    obstacle : Obstacle or None
+    ground_effect : GroundEffect
+    drag : bool, default True
+        Apply the GPD body-drag term.
+
+    Attributes
+    ----------
+    state : ndarray, shape (N, 17)
+        ``[p(3), v(3), q(4), omega(3), T(4)]``.
+    """
+
+    P, V, Q, W, T = slice(0, 3), slice(3, 6), slice(6, 10), slice(10, 13), slice(13, 17)
+
+    def __init__(self, n, vehicle: Vehicle = Vehicle(), mass=None, k_ge=1.0, obstacle: Obstacle | None = Obstacle(),
+                 ground_effect: GroundEffect = GroundEffect(), drag: bool = True):
+        self.n = int(n)
+        self.vehicle = vehicle
+        self.mass = np.broadcast_to(np.asarray(vehicle.mass if mass is None else mass, float), (self.n,)).copy()
+        self.k_ge = np.broadcast_to(np.asarray(k_ge, float), (self.n,)).copy()
+        if np.any(~np.isfinite(self.mass)) or np.any(self.mass <= 0):
+            raise ValueError("mass must be finite and positive for every flight")
+        if np.any(~np.isfinite(self.k_ge)) or np.any(self.k_ge < 0):
+            raise ValueError("k_ge must be finite and >= 0 for every flight")
+        self.obstacle = obstacle
+        self.ge = ground_effect
+        self.drag = bool(drag)
+        self.inertia = np.asarray(vehicle.inertia, float)
+        self.motor_xy = vehicle.motor_xy
+        self.state = np.zeros((self.n, 17))
+        self.state[:, 6] = 1.0
+        self.ge_ratio = np.ones((self.n, 4))
+        self.acc_ext = np.zeros((self.n, 3))
+        self._inv_mass = 1.0 / self.mass
+        self._inv_tau = 1.0 / vehicle.motor_tau
+        mx, my = self.motor_xy[:, 0], self.motor_xy[:, 1]
+        # Rotor thrusts -> body torques: tau_x = sum y_i F_i, tau_y = -sum x_i F_i, tau_z = c sum s_i F_i.
+        self._torque_map = np.stack([my, -mx, vehicle.torque_per_thrust * _YAW_SIGN], axis=1)
+
+    # ------------------------------------------------------------------ set-up
+    def hover_at(self, position):
+        """Put every flight at rest at ``position`` (N, 3) with motors at the hover thrust."""
+        s = self.state
+        s[:] = 0.0
+        s[:, self.P] = position
+        s[:, 6] = 1.0
+        self.update_ground_effect()
+        s[:, self.T] = (self.mass * GRAVITY / self.ge_ratio.sum(axis=1))[:, None]
+
+    # ---------------------------------------------------------- ground effect
+    def rotor_positions(self, state=None):
+        """World positions (N, 4, 3) of the rotor hubs."""
+        s = self.state if state is None else state
+        R = quat_to_rotmat(s[:, self.Q])
+        arm = np.zeros((4, 3))
+        arm[:, :2] = self.motor_xy
+        return s[:, None, self.P] + np.einsum("nij,kj->nki", R, arm)
+
+    def update_ground_effect(self):
+        """Recompute the per-rotor thrust ratios from the current state.
+
+        Called once per integration step (held through the RK4 stages): the rotor heights change
+        by well under a millimetre in 1 ms, so this costs nothing in accuracy and saves 3/4 of the work.
+        """
+        if self.ge.model == "none":
+            self.ge_ratio[:] = 1.0
+            return self.ge_ratio
+        R = self.vehicle.rotor_radius
+        hubs = self.rotor_positions()
+        z = hubs[..., 2]
+        T = np.maximum(self.state[:, self.T], 1e-6)
+        vi2 = T / (2.0 * AIR_DENSITY * np.pi * R * R)  # hover induced velocity squared, per rotor
+        V2 = (self.state[:, 3] ** 2 + self.state[:, 4] ** 2)[:, None]
+        sf = vi2 / (vi2 + V2) if self.ge.forward_flight else np.ones_like(vi2)
+        k = self.k_ge[:, None]
+        floor = ground_effect_ratio(z, R, k, sf, self.ge.z_min_r, self.ge.max_term)
+        if self.obstacle is None:
+            self.ge_ratio[:] = floor
+            return self.ge_ratio
+        x, y = hubs[..., 0], hubs[..., 1]
+        if self.ge.wake_skew:
+            # The wake trails aft by about z V / v_i; it is the wake, not the hub, that meets the surface.
+            vx, vy = self.state[:, 3][:, None], self.state[:, 4][:, None]
+            tz = np.maximum(z - self.obstacle.height, 0.0) / np.sqrt(vi2)
+            x, y = x - vx * tz, y - vy * tz
+        frac = disk_fraction_over(x, y, R, self.obstacle)
+        top = ground_effect_ratio(z - self.obstacle.height, R, k, sf, self.ge.z_min_r, self.ge.max_term)
+        self.ge_ratio[:] = frac * top + (1.0 - frac) * floor
+        return self.ge_ratio
+
+    # ---------------------------------------------------------------- dynamics
+    def _deriv(self, s, T_cmd):
+        # Written component by component: at a few hundred flights the cost is numpy call overhead,
+        # so fewer, simpler calls (no stack/cross/einsum) make the integrator several times faster.
+        w_, x_, y_, z_ = s[:, 6], s[:, 7], s[:, 8], s[:, 9]
+        p_, q_, r_ = s[:, 10], s[:, 11], s[:, 12]
+        T = s[:, self.T]
+        F = T * self.ge_ratio  # per-rotor thrust including ground effect
+        d = np.empty_like(s)
+        d[:, 0:3] = s[:, 3:6]
+        a = F.sum(axis=1) * self._inv_mass
+        d[:, 3] = (2 * a) * (x_ * z_ + w_ * y_)
+        d[:, 4] = (2 * a) * (y_ * z_ - w_ * x_)
+        d[:, 5] = a * (1 - 2 * (x_ * x_ + y_ * y_)) - GRAVITY
+        d[:, 3:6] += self.acc_ext
+        # Quaternion kinematics q_dot = 0.5 q (x) (0, omega).
+        d[:, 6] = -0.5 * (x_ * p_ + y_ * q_ + z_ * r_)
+        d[:, 7] = 0.5 * (w_ * p_ + y_ * r_ - z_ * q_)
+        d[:, 8] = 0.5 * (w_ * q_ + z_ * p_ - x_ * r_)
+        d[:, 9] = 0.5 * (w_ * r_ + x_ * q_ - y_ * p_)
+        tau = F @ self._torque_map  # (N, 3) body torques
+        Ix, Iy, Iz = self.inertia
+        d[:, 10] = (tau[:, 0] - (Iz - Iy) * q_ * r_) / Ix
+        d[:, 11] = (tau[:, 1] - (Ix - Iz) * r_ * p_) / Iy
+        d[:, 12] = (tau[:, 2] - (Iy - Ix) * p_ * q_) / Iz
+        d[:, self.T] = (T_cmd - T) * self._inv_tau
+        return d
+
+    def update_drag(self):
+        """Body drag of GPD, -k (sum omega_i) v in the body frame, as a world acceleration (held per step)."""
+        if not self.drag:
+            self.acc_ext[:] = 0.0
+            return self.acc_ext
+        s = self.state
+        Rm = quat_to_rotmat(s[:, self.Q])
+        v_b = np.einsum("nji,nj->ni", Rm, s[:, self.V])
+        spin = np.sqrt(np.maximum(s[:, self.T], 0.0) / self.vehicle.kf).sum(axis=1)
+        kd = np.array([self.vehicle.drag_xy, self.vehicle.drag_xy, self.vehicle.drag_z])
+        f_b = -kd * spin[:, None] * v_b
+        self.acc_ext[:] = np.einsum("nij,nj->ni", Rm, f_b) * self._inv_mass[:, None]
+        return self.acc_ext
+
+    def step(self, pwm, dt=1e-3, active=None):
+        """Advance by ``dt`` with the motor commands ``pwm`` (N, 4 counts) held.
+
+        Parameters
+        ----------
+        pwm : ndarray, shape (N, 4)
+        dt : float
+        active : ndarray of bool, shape (N,), optional
+            Flights not active are frozen (their state is not changed): this is how flights of
+            different durations share one batch.
+        """
+        T_cmd = pwm_to_thrust(pwm, self.vehicle.thrust_map)
+        # Ground effect and drag are evaluated once per step and held through the RK4 stages.
+        self.update_ground_effect()
+        self.update_drag()
+        s = self.state
+        k1 = self._deriv(s, T_cmd)
+        k2 = self._deriv(s + 0.5 * dt * k1, T_cmd)
+        k3 = self._deriv(s + 0.5 * dt * k2, T_cmd)
+        k4 = self._deriv(s + dt * k3, T_cmd)
+        new = s + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        new[:, self.Q] /= np.linalg.norm(new[:, self.Q], axis=1, keepdims=True)
+        # A crashed or diverged vehicle (NaN/inf, or below the floor) is frozen and reported, never raised.
+        bad = ~np.all(np.isfinite(new), axis=1)
+        if active is not None:
+            bad |= ~active
+        if np.any(bad):
+            new[bad] = s[bad]
+        self.state = new
+        return self.state
