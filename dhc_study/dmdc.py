@@ -178,6 +178,8 @@ def _householder_chunk(W: np.ndarray, q: int, n: int):
 
 
 _EPS = np.finfo(float).eps
+_JACOBI_MAX_Q = 4       # n + m up to which the batched Jacobi is used ...
+_JACOBI_MIN_BATCH = 256  # ... for chunks of at least this many fits
 
 
 def _jacobi_singular_values(R: np.ndarray, max_sweeps: int = 30) -> np.ndarray:
@@ -236,6 +238,31 @@ def _jacobi_singular_values(R: np.ndarray, max_sweeps: int = 30) -> np.ndarray:
     sv *= scale
     sv.sort(axis=0)
     return sv[::-1]
+
+
+def _small_batch_fit(Xb, Ub, Yb, batch, n, m, k, rtol):
+    """A few fits (e.g. one refit per control step): LAPACK QR per fit beats the vectorised loop,
+    whose cost is a fixed number of numpy calls regardless of the batch size."""
+    q = n + m
+    N = int(np.prod(batch, dtype=int))
+    OmT = np.concatenate([Xb.reshape(N, n, k), Ub.reshape(N, m, k)], axis=-2).swapaxes(-1, -2)  # (N, k, q)
+    YT = Yb.reshape(N, n, k).swapaxes(-1, -2)
+    Q, R = np.linalg.qr(OmT)
+    s = np.linalg.svd(R, compute_uv=False)
+    rk = np.sum(s > rtol * s[:, :1], axis=-1)
+    G = np.empty((N, n, q))
+    ok = rk == q
+    if np.any(ok):
+        G[ok] = np.linalg.solve(R[ok], Q[ok].swapaxes(-1, -2) @ YT[ok]).swapaxes(-1, -2)
+    if not np.all(ok):
+        Gb, _ = _svd_solve(OmT[~ok].swapaxes(-1, -2), YT[~ok].swapaxes(-1, -2), None, rtol)
+        G[~ok] = Gb
+    resid = np.linalg.norm((YT - OmT @ G.swapaxes(-1, -2)).reshape(N, -1), axis=-1)
+    with np.errstate(divide="ignore"):
+        cond = np.where(ok, s[:, 0] / s[:, -1], np.inf)
+    G = G.reshape(batch + (n, q))
+    return DMDcFit(A=G[..., :n], B=G[..., n:], rank=rk.reshape(batch), cond=cond.reshape(batch),
+                   residual=resid.reshape(batch), singular_values=s.reshape(batch + (q,)), rtol=rtol)
 
 
 def _svd_solve(Om: np.ndarray, Y: np.ndarray, rank, rtol: float):
@@ -303,6 +330,8 @@ def dmdc(X, U, Y, rank: int | None = None, rtol: float | None = None) -> DMDcFit
             cond = s[..., 0] / s[..., -1]
         return DMDcFit(G[..., :n], G[..., n:], r, cond, resid, s, rtol)
 
+    if N < _JACOBI_MIN_BATCH:
+        return _small_batch_fit(Xb, Ub, Yb, batch, n, m, k, rtol)
     # Each chunk is filled straight from the input slices into the batch-innermost
     # layout (k, q + n, C), so every vector operation runs over contiguous trials.
     Xf, Uf, Yf = Xb.reshape(N, n, k), Ub.reshape(N, m, k), Yb.reshape(N, n, k)
@@ -319,8 +348,13 @@ def dmdc(X, U, Y, rank: int | None = None, rtol: float | None = None) -> DMDcFit
         Wc[:, q:] = Yf[lo:hi].transpose(2, 1, 0)
         Z, R, res = _householder_chunk(Wc, q, n)
         G[lo:hi] = Z.transpose(2, 1, 0)
-        # Singular values of Omega are those of R (Omega^T = Q R).
-        s[lo:hi] = _jacobi_singular_values(R).T
+        # Singular values of Omega are those of R (Omega^T = Q R). The vectorised Jacobi pays
+        # off for many small R; for a few fits or a large q (O(q^2) rotations per sweep, each a
+        # handful of numpy calls) LAPACK on the stacked R is faster.
+        if q <= _JACOBI_MAX_Q and hi - lo >= 64:
+            s[lo:hi] = _jacobi_singular_values(R).T
+        else:
+            s[lo:hi] = np.linalg.svd(R.transpose(2, 0, 1), compute_uv=False)
         resid[lo:hi] = res
     rk = np.sum(s > rtol * s[:, :1], axis=-1)
     bad = (rk < q) | ~np.all(np.isfinite(G), axis=(1, 2))
