@@ -80,6 +80,15 @@ MATHJAX_DIR = "_static/mathjax"
 # .js/.css file under a ``_static`` source folder (all of MathJax) to every page.
 _STAGE_STATIC = "_offline_static"
 
+# pydata-sphinx-theme clips div.math (overflow: hidden) and only lets MathJax 3's
+# <mjx-container> scroll; give MathJax 2's output the same horizontal scrolling.
+_BOOK_CSS = """\
+div.math > .MathJax_Display, div.math > .MathJax_SVG_Display {
+  flex-grow: 1; min-width: 0; overflow-x: auto; overflow-y: hidden; padding-bottom: .2rem;
+}
+"""
+_BOOK_CSS_FILE = "dhc-book.css"
+
 _WIDGET_MIME = "application/vnd.jupyter.widget-view+json"
 _SCHEME = re.compile(r"^[a-zA-Z][a-zA-Z0-9+.-]*:")
 _DOC_SUFFIXES = {".md", ".ipynb", ".rst", ".myst"}
@@ -143,8 +152,8 @@ def _mathjax2_config() -> dict:
         "TeX": {"extensions": ["AMSmath.js", "AMSsymbols.js"],
                 "equationNumbers": {"autoNumber": "none"}},
         "HTML-CSS": {"availableFonts": [], "preferredFont": None, "webFont": MATHJAX_FONT,
-                     "imageFont": None},
-        "SVG": {"font": MATHJAX_FONT},
+                     "imageFont": None, "linebreaks": {"automatic": True}},
+        "SVG": {"font": MATHJAX_FONT, "linebreaks": {"automatic": True}},
         "messageStyle": "none",
     }
 
@@ -287,6 +296,7 @@ def _config_yml(title: str, author: str) -> str:
         "mathjax_path": f"{MATHJAX_DIR.removeprefix('_static/')}/MathJax.js?config={MATHJAX_CONFIG}",
         "mathjax2_config": _mathjax2_config(),
         "html_static_path": [_STAGE_STATIC],
+        "html_css_files": [_BOOK_CSS_FILE],
         "myst_update_mathjax": False,
         "myst_dmath_double_inline": True,
         # Slug anchors for headings, so README-style links like (#make-targets) resolve.
@@ -361,6 +371,11 @@ def _prepare_notebook(src: Path, dest: Path, linker: _Linker, base_dirs) -> None
 
     nb = nbformat.read(src, as_version=4)
     nb.metadata.pop("widgets", None)
+    images = sum(1 for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+                 if any(k.startswith("image/") for k in o.get("data", {})))
+    if images == 0:
+        warnings.warn(f"book: {src.name} has no figure outputs (was it executed with "
+                      "MPLBACKEND=Agg? The kernel then shows no inline figures)", stacklevel=3)
     for cell in nb.cells:
         if cell.cell_type == "markdown":
             cell.source = linker.markdown(cell.source, base_dirs, where=src.name)
@@ -486,6 +501,7 @@ def build_book(executed_dir, out_dir, title: str = "DHC reproducible study", *,
         shutil.rmtree(stage)
     stage.mkdir(parents=True)
     shutil.copytree(mathjax_source(), stage / _STAGE_STATIC / Path(MATHJAX_DIR).name)
+    (stage / _STAGE_STATIC / _BOOK_CSS_FILE).write_text(_BOOK_CSS, encoding="utf-8")
 
     docs = {readme: "intro", (ROOT / "README.md").resolve(): "intro"}
     for p in paths:
