@@ -27,7 +27,9 @@ STIX-Web fonts, not MathJax's default TeX fonts, so ``mathjax2_config`` makes HT
 SVG output use ``STIX-Web`` and turns off image fonts. MyST turns ``$...$``, ``$$...$$`` and
 amsmath environments (``dollarmath``, ``amsmath``) into ``math`` elements wrapped in
 ``\\(...\\)`` / ``\\[...\\]``. The tex2jax settings typeset only those elements, plus
-notebook ``text/latex`` outputs, and leave stray dollar signs in prose alone.
+notebook ``text/latex`` outputs, and leave stray dollar signs in prose alone. Automatic
+line breaking keeps wide display equations inside the text column: the theme clips
+``div.math`` for MathJax 2 output.
 
 Other things that would reach the network are turned off: launch, Thebe, comments,
 analytics, the repository/edit/issue buttons, and the CDN ``require.js`` that myst-nb adds
