@@ -1,4 +1,9 @@
 # Small parameters for tests and CI: every notebook runs end to end in seconds.
-01_toy_dmdc_bounds: {}
+01_toy_dmdc_bounds:
+  sigmas: [0.05, 0.3, 1.0]
+  n_trials: 300
+  n_snapshots: 8
+  snapshot_grid: [4, 6, 9]
+  snapshot_trials: 200
 02_planar_quadrotor: {}
 03_ground_effect_replay: {}
