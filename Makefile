@@ -27,7 +27,6 @@ XDIR := $(BUILD)/$(PARAMS)
 export OPENBLAS_NUM_THREADS := 1
 export OMP_NUM_THREADS := 1
 export MKL_NUM_THREADS := 1
-export MPLBACKEND := Agg
 export PYDEVD_DISABLE_FILE_VALIDATION := 1
 
 NOTEBOOKS := 01_toy_dmdc_bounds 02_planar_quadrotor 03_ground_effect_replay
@@ -76,7 +75,7 @@ $(XDIR)/$(1).ipynb: notebooks/$(1).ipynb $(PDIR)/$(1).yaml $(COMMON) $(SRC_$(1))
 	@mkdir -p $(XDIR)
 	@echo "notebook $(1) [$(PARAMS)] -> $(OUT)"
 	@start=$$$$(date +%s); \
-	$(PAPERMILL) -k python3 --cwd notebooks --log-level WARNING notebooks/$(1).ipynb $$@.tmp.ipynb \
+	env -u MPLBACKEND $(PAPERMILL) -k python3 --cwd notebooks --log-level WARNING notebooks/$(1).ipynb $$@.tmp.ipynb \
 	    -f $(PDIR)/$(1).yaml -p out_dir "$(OUT)" && mv $$@.tmp.ipynb $$@ \
 	    && echo "notebook $(1) done in $$$$(( $$$$(date +%s) - start )) s" \
 	    || { rm -f $$@.tmp.ipynb; exit 1; }
@@ -89,7 +88,7 @@ test: $(STAMP) ## run the test suite (unit, property-based, notebooks with small
 bench: $(STAMP) ## run the benchmarks (one BLAS thread) and write benchmarks/results/
 	$(PY) benchmarks/run.py
 
-html: $(STAMP) ## render the executed notebooks into an offline book under build/html
+html: $(STAMP) dhc_study/book.py README.md ## render the executed notebooks into an offline book under build/html
 	$(MAKE) all
 	$(PY) -m dhc_study.book $(XDIR) $(BUILD)/html
 
