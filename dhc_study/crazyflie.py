@@ -295,7 +295,7 @@ class Crazyflie:
         self._inv_tau = 1.0 / vehicle.motor_tau
         mx, my = self.motor_xy[:, 0], self.motor_xy[:, 1]
         # Rotor thrusts -> body torques: tau_x = sum y_i F_i, tau_y = -sum x_i F_i, tau_z = c sum s_i F_i.
-        self._torque_map = np.stack([my, -mx, vehicle.torque_per_thrust * _YAW_SIGN], axis=1)
+        self._torque_map_T = np.stack([my, -mx, vehicle.torque_per_thrust * _YAW_SIGN], axis=0)
 
     # ------------------------------------------------------------------ set-up
     def hover_at(self, position):
@@ -312,9 +312,9 @@ class Crazyflie:
         """World positions (N, 4, 3) of the rotor hubs."""
         s = self.state if state is None else state
         R = quat_to_rotmat(s[:, self.Q])
-        arm = np.zeros((4, 3))
-        arm[:, :2] = self.motor_xy
-        return s[:, None, self.P] + np.einsum("nij,kj->nki", R, arm)
+        # R @ [ax, ay, 0] for the four arms: only the first two columns of R matter.
+        return s[:, None, self.P] + R[:, None, :, 0] * self.motor_xy[None, :, 0:1] \
+            + R[:, None, :, 1] * self.motor_xy[None, :, 1:2]
 
     def update_ground_effect(self):
         """Recompute the per-rotor thrust ratios from the current state.
@@ -350,30 +350,33 @@ class Crazyflie:
 
     # ---------------------------------------------------------------- dynamics
     def _deriv(self, s, T_cmd):
-        # Written component by component: at a few hundred flights the cost is numpy call overhead,
-        # so fewer, simpler calls (no stack/cross/einsum) make the integrator several times faster.
-        w_, x_, y_, z_ = s[:, 6], s[:, 7], s[:, 8], s[:, 9]
-        p_, q_, r_ = s[:, 10], s[:, 11], s[:, 12]
-        T = s[:, self.T]
-        F = T * self.ge_ratio  # per-rotor thrust including ground effect
+        """State derivative in the transposed layout ``s`` (17, N) (rows contiguous).
+
+        Written component by component: at a few hundred flights the cost is numpy call overhead
+        and strided access, so contiguous rows and simple calls (no stack/cross/einsum) make the
+        integrator several times faster than the textbook vector form.
+        """
+        w_, x_, y_, z_ = s[6], s[7], s[8], s[9]
+        p_, q_, r_ = s[10], s[11], s[12]
+        T = s[13:17]
+        F = T * self._ge_T  # per-rotor thrust including ground effect, (4, N)
         d = np.empty_like(s)
-        d[:, 0:3] = s[:, 3:6]
-        a = F.sum(axis=1) * self._inv_mass
-        d[:, 3] = (2 * a) * (x_ * z_ + w_ * y_)
-        d[:, 4] = (2 * a) * (y_ * z_ - w_ * x_)
-        d[:, 5] = a * (1 - 2 * (x_ * x_ + y_ * y_)) - GRAVITY
-        d[:, 3:6] += self.acc_ext
+        d[0:3] = s[3:6]
+        a2 = (2.0 * self._inv_mass) * F.sum(axis=0)
+        d[3] = a2 * (x_ * z_ + w_ * y_) + self._acc_T[0]
+        d[4] = a2 * (y_ * z_ - w_ * x_) + self._acc_T[1]
+        d[5] = a2 * (0.5 - (x_ * x_ + y_ * y_)) + (self._acc_T[2] - GRAVITY)
         # Quaternion kinematics q_dot = 0.5 q (x) (0, omega).
-        d[:, 6] = -0.5 * (x_ * p_ + y_ * q_ + z_ * r_)
-        d[:, 7] = 0.5 * (w_ * p_ + y_ * r_ - z_ * q_)
-        d[:, 8] = 0.5 * (w_ * q_ + z_ * p_ - x_ * r_)
-        d[:, 9] = 0.5 * (w_ * r_ + x_ * q_ - y_ * p_)
-        tau = F @ self._torque_map  # (N, 3) body torques
+        d[6] = -0.5 * (x_ * p_ + y_ * q_ + z_ * r_)
+        d[7] = 0.5 * (w_ * p_ + y_ * r_ - z_ * q_)
+        d[8] = 0.5 * (w_ * q_ + z_ * p_ - x_ * r_)
+        d[9] = 0.5 * (w_ * r_ + x_ * q_ - y_ * p_)
+        tau = self._torque_map_T @ F  # (3, N) body torques
         Ix, Iy, Iz = self.inertia
-        d[:, 10] = (tau[:, 0] - (Iz - Iy) * q_ * r_) / Ix
-        d[:, 11] = (tau[:, 1] - (Ix - Iz) * r_ * p_) / Iy
-        d[:, 12] = (tau[:, 2] - (Iy - Ix) * p_ * q_) / Iz
-        d[:, self.T] = (T_cmd - T) * self._inv_tau
+        d[10] = (tau[0] - (Iz - Iy) * q_ * r_) / Ix
+        d[11] = (tau[1] - (Ix - Iz) * r_ * p_) / Iy
+        d[12] = (tau[2] - (Iy - Ix) * p_ * q_) / Iz
+        d[13:17] = (T_cmd - T) * self._inv_tau
         return d
 
     def update_drag(self):
@@ -383,11 +386,11 @@ class Crazyflie:
             return self.acc_ext
         s = self.state
         Rm = quat_to_rotmat(s[:, self.Q])
-        v_b = np.einsum("nji,nj->ni", Rm, s[:, self.V])
+        v_b = (Rm * s[:, self.V][:, :, None]).sum(axis=1)  # R^T v
         spin = np.sqrt(np.maximum(s[:, self.T], 0.0) / self.vehicle.kf).sum(axis=1)
         kd = np.array([self.vehicle.drag_xy, self.vehicle.drag_xy, self.vehicle.drag_z])
         f_b = -kd * spin[:, None] * v_b
-        self.acc_ext[:] = np.einsum("nij,nj->ni", Rm, f_b) * self._inv_mass[:, None]
+        self.acc_ext[:] = (Rm * f_b[:, None, :]).sum(axis=2) * self._inv_mass[:, None]
         return self.acc_ext
 
     def step(self, pwm, dt=1e-3, active=None):
@@ -401,16 +404,19 @@ class Crazyflie:
             Flights not active are frozen (their state is not changed): this is how flights of
             different durations share one batch.
         """
-        T_cmd = pwm_to_thrust(pwm, self.vehicle.thrust_map)
+        T_cmd = pwm_to_thrust(pwm, self.vehicle.thrust_map).T
         # Ground effect and drag are evaluated once per step and held through the RK4 stages.
         self.update_ground_effect()
         self.update_drag()
+        self._ge_T = np.ascontiguousarray(self.ge_ratio.T)
+        self._acc_T = np.ascontiguousarray(self.acc_ext.T)
         s = self.state
-        k1 = self._deriv(s, T_cmd)
-        k2 = self._deriv(s + 0.5 * dt * k1, T_cmd)
-        k3 = self._deriv(s + 0.5 * dt * k2, T_cmd)
-        k4 = self._deriv(s + dt * k3, T_cmd)
-        new = s + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        sT = np.ascontiguousarray(s.T)
+        k1 = self._deriv(sT, T_cmd)
+        k2 = self._deriv(sT + (0.5 * dt) * k1, T_cmd)
+        k3 = self._deriv(sT + (0.5 * dt) * k2, T_cmd)
+        k4 = self._deriv(sT + dt * k3, T_cmd)
+        new = (sT + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)).T.copy()
         new[:, self.Q] /= np.linalg.norm(new[:, self.Q], axis=1, keepdims=True)
         # A crashed or diverged vehicle (NaN/inf, or below the floor) is frozen and reported, never raised.
         bad = ~np.all(np.isfinite(new), axis=1)

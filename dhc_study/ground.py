@@ -42,6 +42,7 @@ from .firmware import Mellinger, MocapKalman, PIDCascade, PIDGains
 __all__ = [
     "ROTOR_RADIUS", "OBSTACLE_HEIGHT", "CONTROLLERS", "GroundConfig", "validate_study", "flight_table",
     "flight_seed", "draw_variations", "reference", "fly", "deviation_metrics", "run_study", "CSV_COLUMNS",
+    "write_example_log",
 ]
 
 ROTOR_RADIUS = 0.023  # m, the paper's r
@@ -69,9 +70,16 @@ class GroundConfig:
         m/s^2, acceleration of the trapezoidal speed profile at both ends of the line.
     t_settle, t_tail : float, default 1.5, 2.0
         s of hover before the line and of hold at its end.
-    dhc_rate : float, default 100
-        Hz at which DHC (and the setpoint stream) runs; must divide 1000.
-    dhc_variant : {"DHC", "paper"}, default "DHC"
+    setpoint_rate : float, default 100
+        Hz of the setpoint stream to the vehicle (reference updates, logging); must divide 1000.
+    dhc_rate : float, default 20
+        Hz at which DHC runs (the refined height is held between its updates); must divide
+        ``setpoint_rate``. At 100 Hz the vehicle's height barely responds within one period (plus
+        10 ms mocap latency), the one-step DMDc model's input gain is unidentifiable and DHC
+        diverges on the PID (the notebook's rate ablation shows it), so 20 Hz is the default.
+    dhc_variant : {"DHC", "paper", "paper-pinv", "inverse"}, default "DHC"
+        A named variant of :data:`dhc_study.dhc.VARIANTS` ("DHC" = the study's recommended one,
+        "paper" = Algorithm 1 read literally).
     dhc_options : dict, default {}
         Passed to ``DHC(...)``.
     mocap_noise : float, default 0.5e-3
@@ -111,7 +119,8 @@ class GroundConfig:
     ramp_accel: float = 2.0
     t_settle: float = 1.5
     t_tail: float = 2.0
-    dhc_rate: float = 100.0
+    setpoint_rate: float = 100.0
+    dhc_rate: float = 20.0
     dhc_variant: str = "DHC"
     dhc_options: dict = field(default_factory=dict)
     mocap_noise: float = 0.5e-3
@@ -133,13 +142,14 @@ class GroundConfig:
     dt: float = 1e-3
 
     def __post_init__(self):
-        for name in ("line_length", "obstacle_length", "obstacle_width", "ramp_accel", "dhc_rate",
+        for name in ("line_length", "obstacle_length", "obstacle_width", "ramp_accel", "dhc_rate", "setpoint_rate",
                      "mocap_rate", "mass", "motor_tau", "kf_accel_std", "kf_meas_std", "dt", "xy_vel_max"):
             check_positive(name, getattr(self, name))
         for name in ("t_settle", "t_tail", "mocap_noise", "mocap_latency", "k_ge", "k_ge_spread",
                      "mass_spread", "start_jitter"):
             check_positive(name, getattr(self, name), allow_zero=True)
-        check_choice("dhc_variant", self.dhc_variant, ("DHC", "paper"))
+        from .dhc import VARIANTS
+        check_choice("dhc_variant", self.dhc_variant, tuple(VARIANTS))
         if not isinstance(self.dhc_options, dict):
             raise ValueError(f"dhc_options must be a dict of DHC keyword arguments; got {self.dhc_options!r}")
         if self.k_ge_spread >= 1:
@@ -147,10 +157,13 @@ class GroundConfig:
         if self.mass_spread >= self.mass:
             raise ValueError(f"mass_spread must be smaller than mass; got {self.mass_spread}")
         ticks = 1.0 / self.dt
-        for name in ("dhc_rate", "mocap_rate"):
+        for name in ("setpoint_rate", "dhc_rate", "mocap_rate"):
             div = ticks / getattr(self, name)
             if abs(div - round(div)) > 1e-9 or round(div) < 1:
                 raise ValueError(f"{name} must divide the simulation rate {ticks:g} Hz; got {getattr(self, name)}")
+        ratio = self.setpoint_rate / self.dhc_rate
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(f"dhc_rate must divide setpoint_rate={self.setpoint_rate:g} Hz; got {self.dhc_rate}")
         lat = self.mocap_latency / self.dt
         if abs(lat - round(lat)) > 1e-9:
             raise ValueError(f"mocap_latency must be a whole number of time steps ({self.dt} s); got {self.mocap_latency}")
@@ -300,7 +313,8 @@ def fly(controller, speed, height, seeds, config: GroundConfig = GroundConfig(),
     duration = config.duration(speed)
     n_steps = int(np.ceil(duration.max() / dt)) + 1
     div_mocap = int(round(1 / (config.mocap_rate * dt)))
-    div_sp = int(round(1 / (config.dhc_rate * dt)))
+    div_sp = int(round(1 / (config.setpoint_rate * dt)))
+    div_dhc = int(round(1 / (config.dhc_rate * dt)))
     div_pos, div_att = 10, 2  # 100 Hz position loop, 500 Hz attitude loop (firmware rates)
     lat = int(round(config.mocap_latency / dt))
     n_frames = n_steps // div_mocap + 2
@@ -339,6 +353,7 @@ def fly(controller, speed, height, seeds, config: GroundConfig = GroundConfig(),
     vel_sp = np.zeros((n, 3))
     acc_sp = np.zeros((n, 3))
     meas = cf.state[:, 0:3].copy()
+    z_hat = height[idx_dhc].copy()
     t_meas = 0.0
     for i in range(n_steps):
         t = i * dt
@@ -355,10 +370,11 @@ def fly(controller, speed, height, seeds, config: GroundConfig = GroundConfig(),
             vel_sp = np.stack([vr, np.zeros(n), np.zeros(n)], axis=1)
             acc_sp = np.stack([ar, np.zeros(n), np.zeros(n)], axis=1)
             if dhc_obj is not None:
-                # DHC refines the height setpoint from the latest measured height.
-                with np.errstate(all="ignore"):
-                    r_hat = dhc_obj.step(height[idx_dhc, None], meas[idx_dhc, 2:3])
-                pos_sp[idx_dhc, 2] = np.asarray(r_hat)[:, 0]
+                if i % div_dhc == 0:
+                    # DHC refines the height setpoint from the latest measured height; held in between.
+                    with np.errstate(all="ignore"):
+                        z_hat = np.asarray(dhc_obj.step(height[idx_dhc, None], meas[idx_dhc, 2:3]))[:, 0]
+                pos_sp[idx_dhc, 2] = z_hat
             k = i // div_sp
             rec["x"][:, k], rec["y"][:, k], rec["z"][:, k] = meas[:, 0], meas[:, 1], meas[:, 2]
             rec["x_true"][:, k], rec["z_true"][:, k] = s[:, 0], s[:, 2]
@@ -455,7 +471,8 @@ def run_study(table: pd.DataFrame, config: GroundConfig = GroundConfig(), n_proc
     if n_procs == 1 or len(groups) == 1:
         outs = [_run_group(g) for g in groups]
     else:
-        ctx = mp.get_context("spawn")  # safe inside a Jupyter kernel (no forked threads)
+        # fork: no re-import of __main__ (works from scripts and kernels alike); the workers only run numpy.
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         with ProcessPoolExecutor(max_workers=min(n_procs, len(groups)), mp_context=ctx) as ex:
             outs = list(ex.map(_run_group, groups))
     results = pd.concat([o[0] for o in outs]).loc[table.index]
@@ -463,3 +480,33 @@ def run_study(table: pd.DataFrame, config: GroundConfig = GroundConfig(), n_proc
     for o in outs:
         traces.update(o[1])
     return results, traces, outs[0][2]
+
+
+def write_example_log(path, controller="geometric", dhc=True, clearance_r=1.0, speed=1.4, seed=0, rate=50.0,
+                      config: GroundConfig = GroundConfig()):
+    """Simulate one flight and write it as a flight log, labelled SYNTHETIC.
+
+    The default is a geometric+DHC flight, so that the flown height setpoint varies (DHC's
+    refinements) and the offline identification of :func:`dhc_study.flightlog.replay_dhc` has data.
+
+    The log follows :mod:`dhc_study.flightlog`'s schema, decimated to ``rate`` Hz.
+    """
+    from .flightlog import save_log
+
+    height = OBSTACLE_HEIGHT + clearance_r * ROTOR_RADIUS
+    s = flight_seed(seed, 0, 0, 0)
+    res = fly(controller, [speed], [height], [s], config, dhc=[dhc], record_full=True)
+    step = int(round(config.setpoint_rate / rate))
+    ok = np.isfinite(res["z"][0])
+    idx = np.flatnonzero(ok)[::step]
+    data = pd.DataFrame(dict(
+        t=res["t"][idx], x=res["x"][0, idx], y=res["y"][0, idx], z=res["z"][0, idx],
+        x_sp=res["x_ref"][0, idx], y_sp=np.zeros(idx.size), z_sp=res["z_sp"][0, idx], z_ref=np.full(idx.size, height),
+        vx=res["vx"][0, idx], vy=res["vy"][0, idx], vz=res["vz"][0, idx],
+        roll=res["roll"][0, idx], pitch=res["pitch"][0, idx], yaw=res["yaw"][0, idx]))
+    comments = ["SYNTHETIC flight log produced by the dhc_study Crazyflie simulator (not a recorded flight).",
+                "Schema: dhc_study/flightlog.py. Units: s, m, m/s, deg."]
+    meta = dict(source="simulator (synthetic)", controller=controller, dhc=dhc, dhc_rate_hz=config.dhc_rate, clearance_r=clearance_r, height_m=round(height, 4),
+                speed_mps=speed, seed=seed, k_ge=config.k_ge, obstacle_x=f"{config.obstacle.x_start:g}-{config.obstacle.x_end:g}",
+                rate_hz=rate)
+    return save_log(path, data, comments, meta)
