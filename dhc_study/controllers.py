@@ -14,10 +14,11 @@ import scipy.sparse as sp
 import control
 
 from ._checks import as_finite_array, check_int, check_positive
+from .dhc import DHC
 from .plants import G, IXX_NOM, M_NOM, continuous_model, discretize
 
 __all__ = ["PAPER_POLES", "PAPER_KP", "DEFAULT_Q", "DEFAULT_R", "sfc_gain", "SFC", "MPC", "MRAC",
-           "condensed_mpc"]
+           "DHCMPC", "condensed_mpc", "build_cvxpy_mpc"]
 
 #: Discrete closed-loop poles of the paper's SFC.
 PAPER_POLES = (0.9, 0.8, -0.9, -0.8, 0.95, -0.95)
@@ -105,8 +106,10 @@ class MPC:
     R : sequence of 2 floats, default :data:`DEFAULT_R` (on the normalised inputs).
     pitch_bound : float, default pi/2
         :math:`\bar\phi` (paper: pitch in :math:`[-\pi/2, \pi/2]`).
-    eps : float, default 1e-7
-        OSQP absolute and relative tolerances (solutions are polished).
+    eps : float, default 1e-6
+        OSQP absolute and relative tolerances. Polishing is off: OSQP 1.1 prints a line on
+        every polish that finds no active set, and at this tolerance the unpolished first
+        input agrees with the cvxpy solution to < 1e-4 relative (tested).
 
     Notes
     -----
@@ -120,7 +123,7 @@ class MPC:
     """
 
     def __init__(self, dt: float = 0.05, horizon: int = 10, control_horizon: int = 2, Q=DEFAULT_Q,
-                 R=DEFAULT_R, pitch_bound: float = np.pi / 2, eps: float = 1e-7):
+                 R=DEFAULT_R, pitch_bound: float = np.pi / 2, eps: float = 1e-6):
         self.dt = check_positive("dt", dt)
         self.horizon = check_int("horizon", horizon, minimum=1)
         self.control_horizon = check_int("control_horizon", control_horizon, minimum=1)
@@ -142,6 +145,8 @@ class MPC:
         self.Cphi = self.Gam[2::6]                                   # pitch rows, (N, nv)
         self.Phiphi = self.Phi[2::6]                                 # (N, 6)
         self.D = np.array([M_NOM, IXX_NOM])
+        self._Mx = 2.0 * self.F @ self.Phi
+        self._Mr = -2.0 * self.F @ np.tile(np.eye(6), (self.horizon, 1))
         self.eps = float(eps)
         self._osqp = None
         self._P_scale = None
@@ -159,19 +164,33 @@ class MPC:
 
     def qlu(self, x, r):
         """Linear term and constraint bounds for one state ``x`` (6,) and reference ``r`` (6,)."""
-        e = self.Phi @ x - np.tile(r, self.horizon)
-        q = 2.0 * self.F @ e
+        # q = 2 Gamma^T Qbar (Phi x - rbar) with the products precomputed: q = Mx x + Mr r.
+        q = self._Mx @ x + self._Mr @ r
         pp = self.Phiphi @ x
         return q, -self.pitch_bound - pp, self.pitch_bound - pp
 
+    def _triu_csc(self, P):
+        """Dense upper triangle as CSC with every entry structural (explicit zeros kept, so Px updates fit)."""
+        nv = self.nv
+        rows = np.concatenate([np.arange(j + 1) for j in range(nv)])
+        indptr = np.concatenate([[0], np.cumsum(np.arange(1, nv + 1))])
+        return sp.csc_matrix((P.T[self._triu_cm], rows, indptr), shape=(nv, nv))
+
     def _setup(self, scale):
-        P = sp.csc_matrix(np.triu(self.P(scale)))
+        self._triu_cm = np.tril(np.ones((self.nv, self.nv), bool))   # CSC order of the upper triangle
+        P = self._triu_csc(self.P(scale))
         q, l, u = self.qlu(np.zeros(6), np.zeros(6))
         self._osqp = osqp.OSQP()
         self._osqp.setup(P, q, sp.csc_matrix(self.Cphi), l, u, verbose=False, eps_abs=self.eps,
-                         eps_rel=self.eps, polishing=True, warm_starting=True, max_iter=10000)
+                         eps_rel=self.eps, polishing=False, warm_starting=True, max_iter=10000,
+                         check_termination=5)
+        # The public wrapper's update()/solve() spend ~45 us per call in Python bookkeeping
+        # (derivative caches, a fresh results namespace); the compiled solver object it wraps
+        # has the same update/solve verbs without that overhead. Use it when present.
+        raw = getattr(self._osqp, "_solver", None)
+        self._raw = raw if raw is not None and hasattr(raw, "update_data_vec") else None
+        self._SOLVED = osqp.SolverStatus.OSQP_SOLVED if hasattr(osqp, "SolverStatus") else None
         self._P_scale = None if scale is None else np.array(scale, float)
-        self._Ptriu_idx = np.triu_indices(self.nv)
 
     def _solve_one(self, x, r, scale=None):
         """OSQP solve for one trial; returns (w or None, status)."""
@@ -179,10 +198,25 @@ class MPC:
             self._setup(scale)
         elif not (scale is None and self._P_scale is None) and not (
                 scale is not None and self._P_scale is not None and np.array_equal(scale, self._P_scale)):
-            Pt = np.triu(self.P(scale))
-            self._osqp.update(Px=sp.csc_matrix(Pt).data)
+            # Upper triangle of the dense P in CSC order (column-major), as set up.
+            Px = self.P(scale).T[self._triu_cm]
+            if self._raw is not None:
+                self._raw.update_data_mat(P_x=Px, P_i=None, A_x=None, A_i=None)
+            else:
+                self._osqp.update(Px=Px)
             self._P_scale = None if scale is None else np.array(scale, float)
         q, l, u = self.qlu(x, r)
+        if self._raw is not None:
+            raw = self._raw
+            raw.update_data_vec(q=q, l=l, u=u)
+            raw.solve()
+            info = raw.info
+            ok = info.status_val == self._SOLVED
+            if not ok:
+                self.last_status = info.status
+                return None, info.status
+            self.last_status = "solved"
+            return np.array(raw.solution.x), "solved"
         self._osqp.update(q=q, l=l, u=u)
         res = self._osqp.solve(raise_error=False)
         status = res.info.status
@@ -196,6 +230,9 @@ class MPC:
         """One MPC step. ``x`` (6,) or (N, 6); ``r`` (6,) or (N, 6); ``scale`` None, (2,) or (N, 2)."""
         x = np.asarray(x, float)
         if x.ndim == 1:
+            # One trial: a non-finite state is bad input (in a batch it is a diverged trial).
+            if x.shape != (6,) or not np.all(np.isfinite(x)):
+                raise ValueError(f"x must be a finite state of shape (6,); got {x.tolist()}")
             w, status = self._solve_one(x, np.asarray(r, float), scale)
             if w is None:
                 self.n_failed += 1
@@ -281,7 +318,8 @@ class MRAC:
     def step(self, x, r):
         x = np.asarray(x, float)
         if self.xm is None:
-            self.xm = np.zeros((1, 6)) + x[:1] * 0 + np.nanmean(np.where(np.isfinite(x), x, np.nan), axis=0)
+            # Reference model starts where the trials start (all trials share one initial state).
+            self.xm = np.nan_to_num(x[:1].copy())
         ey = self.xm[:, 0] - x[:, 0]
         ez = self.xm[:, 1] - x[:, 1]
         scale = np.stack([M_NOM / self.m_hat, IXX_NOM / self.I_hat], axis=-1)
@@ -296,3 +334,68 @@ class MRAC:
         self.m_hat = np.where(ok, np.maximum(m_new, self.floor * M_NOM), self.m_hat)
         self.I_hat = np.where(ok, np.maximum(I_new, self.floor * IXX_NOM), self.I_hat)
         return u
+
+
+class DHCMPC:
+    r"""DHC (:class:`dhc_study.dhc.DHC`) wrapped around the MPC: the outer loop refines the
+    position set point :math:`[y_d, z_d]` once per sample, the MPC tracks
+    :math:`[\hat r_y, \hat r_z, 0, 0, 0, 0]`.
+
+    Parameters
+    ----------
+    mpc : MPC
+    n_trials : int
+    **dhc_options
+        Passed to :class:`~dhc_study.dhc.DHC` (``variant`` and its options); the DHC sees the full
+        measured state (n_state = 6) and a 2-D reference (y, z).
+    """
+
+    def __init__(self, mpc: MPC, n_trials: int, **dhc_options):
+        self.mpc = mpc
+        self.dhc = DHC(2, 6, batch_shape=(check_int("n_trials", n_trials, minimum=1),), **dhc_options)
+        self.m_ff = M_NOM
+        self.r_hat = None
+
+    def step(self, x, r):
+        x = np.asarray(x, float)
+        r = np.broadcast_to(np.asarray(r, float), x.shape)
+        self.r_hat = self.dhc.step(r[:, :2], x)
+        xr = np.array(r)
+        xr[:, :2] = self.r_hat
+        return self.mpc.step(x, xr)
+
+
+def build_cvxpy_mpc(mpc: MPC, scale=None):
+    r"""The same MPC problem written independently in cvxpy (states as variables, not condensed).
+
+    DPP-compliant: the parameters are the initial state ``x0`` and the reference ``r``; the
+    tracking cost is written :math:`x^T Q x - 2 (Q r)^T x` (dropping the constant), not
+    ``quad_form(x - r, Q)``, which would be re-canonicalised at every solve. Used by the tests
+    (agreement with the OSQP solution) and the benchmark (speed baseline).
+
+    Returns ``(problem, x0, r, w0)``: solve with ``problem.solve(enforce_dpp=True, ...)`` after
+    setting ``x0.value`` and ``r.value``; ``w0`` is the first normalised input (u0 = w0 * [m0, I0] / s).
+    """
+    import cvxpy as cp
+
+    A, B = continuous_model(M_NOM, IXX_NOM)
+    Ad, Bd = discretize(A, B, mpc.dt)
+    Bw = Bd @ np.diag([M_NOM, IXX_NOM])
+    s = np.ones(2) if scale is None else np.asarray(scale, float)
+    N, Nc = mpc.horizon, mpc.control_horizon
+    x0 = cp.Parameter(6, name="x0")
+    r = cp.Parameter(6, name="r")
+    X = cp.Variable((N + 1, 6))
+    W = cp.Variable((Nc, 2))
+    Qd = np.diag(mpc.Q)
+    Rd = np.diag(mpc.R / s ** 2)
+    cons = [X[0] == x0]
+    cost = 0
+    for i in range(N):
+        cons.append(X[i + 1] == Ad @ X[i] + Bw @ W[min(i, Nc - 1)])
+        cons.append(cp.abs(X[i + 1, 2]) <= mpc.pitch_bound)
+        cost += cp.quad_form(X[i + 1], Qd) - 2 * (Qd @ r) @ X[i + 1]
+    for j in range(Nc):
+        cost += cp.quad_form(W[j], Rd)
+    prob = cp.Problem(cp.Minimize(cost), cons)
+    return prob, x0, r, W[0]

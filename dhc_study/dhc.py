@@ -48,7 +48,7 @@ import numpy as np
 from ._checks import check_choice, check_int, check_positive, check_probability
 from .dmdc import dmdc, has_full_rank
 
-__all__ = ["DHC", "VARIANTS"]
+__all__ = ["DHC", "VARIANTS", "spectral_radius_bound"]
 
 #: Option defaults of each named variant (any option can still be overridden by keyword).
 VARIANTS = {
@@ -75,11 +75,37 @@ VARIANTS = {
 }
 
 
+def spectral_radius_bound(F, squarings: int = 10):
+    """Upper bound :math:`\|F^{2^J}\|_F^{1/2^J} \ge \rho(F)` by repeated squaring (batched).
+
+    Gelfand's formula: the bound tends to the spectral radius as ``J`` grows; with J = 10 a
+    non-normal factor (eigenvector condition number) of 1e3 inflates it by less than 0.7 %.
+    Much cheaper than batched ``eigvals`` and free of overflow (renormalised at each squaring).
+    """
+    B = np.nan_to_num(np.asarray(F, float), nan=np.inf, posinf=np.inf, neginf=np.inf)
+    bad = ~np.all(np.isfinite(B), axis=(-2, -1))
+    B = np.where(bad[..., None, None], 0.0, B)
+    s = np.linalg.norm(B, axis=(-2, -1))
+    logc = np.log(np.where(s > 0, s, 1.0))
+    B = B / np.where(s > 0, s, 1.0)[..., None, None]
+    zero = s == 0
+    for _ in range(squarings):
+        B = B @ B
+        s = np.linalg.norm(B, axis=(-2, -1))
+        zero |= s == 0
+        logc = 2 * logc + np.log(np.where(s > 0, s, 1.0))
+        B = B / np.where(s > 0, s, 1.0)[..., None, None]
+    rho = np.exp(logc / 2 ** squarings)
+    return np.where(bad, np.inf, np.where(zero, 0.0, rho))
+
+
 class _SqrtLS:
     """Batched least squares ``y ~ G phi`` in square-root information form.
 
-    Keeps ``W = [R | Z]`` (q x (q+p)) with ``R^T R = sum lambda^age phi phi^T + reg I`` and
-    ``R^T Z = sum lambda^age phi y^T``; each update is one QR of ``[sqrt(lambda) W; phi^T y^T]``.
+    Keeps ``W = [R | Z]`` (q x (q+p)), R upper triangular, with
+    ``R^T R = sum lambda^age phi phi^T + reg I`` and ``R^T Z = sum lambda^age phi y^T``.
+    Each update appends the row ``[phi^T, y^T]`` and re-triangularises with q Givens rotations
+    (vectorised over the batch), which is numerically the QR of all data seen.
     """
 
     def __init__(self, batch, q, p, forgetting, regularization):
@@ -90,20 +116,57 @@ class _SqrtLS:
         self.lam = forgetting
 
     def update(self, phi, y, mask):
-        row = np.concatenate([phi, y], axis=-1)[..., None, :]
-        M = np.concatenate([np.sqrt(self.lam) * self.W, row], axis=-2)
-        Rn = np.linalg.qr(M, mode="r")[..., :self.q, :]
-        self.W = np.where(mask[..., None, None], Rn, self.W)
+        W = self.W if self.lam == 1.0 else np.sqrt(self.lam) * self.W
+        W = W.copy()
+        row = np.concatenate([phi, y], axis=-1)
+        for i in range(self.q):
+            a = W[..., i, i]
+            bb = row[..., i]
+            h = np.hypot(a, bb)
+            nz = h > 0
+            c = np.where(nz, a / np.where(nz, h, 1.0), 1.0)
+            s = np.where(nz, bb / np.where(nz, h, 1.0), 0.0)
+            wi = W[..., i, i:]
+            ri = row[..., i:]
+            new_w = c[..., None] * wi + s[..., None] * ri
+            new_r = -s[..., None] * wi + c[..., None] * ri
+            W[..., i, i:] = new_w
+            row[..., i:] = new_r
+        self.W = np.where(mask[..., None, None], W, self.W)
 
-    def solve(self, rtol):
-        """Minimum-norm solution G (..., p, q) and full-rank flags (...)."""
-        R = self.W[..., :, :self.q]
-        Z = self.W[..., :, self.q:]
-        U, s, Vh = np.linalg.svd(R)
-        keep = s > rtol * np.maximum(s[..., :1], np.finfo(float).tiny)
-        sinv = np.where(keep, 1.0 / np.where(keep, s, 1.0), 0.0)
-        Gt = np.swapaxes(Vh, -1, -2) @ (sinv[..., :, None] * (np.swapaxes(U, -1, -2) @ Z))
-        return np.swapaxes(Gt, -1, -2), np.all(keep, axis=-1)
+    def full_rank(self, rtol):
+        """Rank check on the triangular factor: every pivot above ``rtol`` times the largest.
+
+        For R from a QR, :math:`|R_{jj}|` is the distance of regressor j from the span of the
+        previous ones, so an exactly (or numerically) dependent regressor gives a ~0 pivot.
+        """
+        d = np.abs(np.diagonal(self.W[..., :, :self.q], axis1=-2, axis2=-1))
+        dmax = d.max(axis=-1)
+        return (dmax > 0) & (d.min(axis=-1) > rtol * dmax)
+
+    def solve(self, rtol, min_norm=True):
+        """Solution G (..., p, q) and full-rank flags (...).
+
+        Full-rank instances: back substitution. Rank-deficient ones: the minimum-norm solution
+        by SVD if ``min_norm`` (the paper's pseudo-inverse), else NaN.
+        """
+        q = self.q
+        R = self.W[..., :, :q]
+        Z = self.W[..., :, q:]
+        full = self.full_rank(rtol)
+        Rs = np.where(full[..., None, None], R, np.eye(q))
+        Gt = np.empty(Z.shape)
+        for i in range(q - 1, -1, -1):
+            acc = Z[..., i, :] - np.einsum("...j,...jk->...k", Rs[..., i, i + 1:], Gt[..., i + 1:, :])
+            Gt[..., i, :] = acc / Rs[..., i, i][..., None]
+        Gt = np.where(full[..., None, None], Gt, np.nan)
+        if min_norm and np.any(~full):
+            bad = ~full
+            U, sv, Vh = np.linalg.svd(R[bad])
+            keep = sv > rtol * np.maximum(sv[..., :1], np.finfo(float).tiny)
+            sinv = np.where(keep, 1.0 / np.where(keep, sv, 1.0), 0.0)
+            Gt[bad] = np.swapaxes(Vh, -1, -2) @ (sinv[..., :, None] * (np.swapaxes(U, -1, -2) @ Z[bad]))
+        return np.swapaxes(Gt, -1, -2), full
 
 
 class DHC:
@@ -276,23 +339,26 @@ class DHC:
                 Bx = G[..., :, nr:nr + nx]
                 B = Bx[..., :, self.output_index]
                 c = G[..., :, -1] if self.affine else np.zeros(b + (nr,))
-                rho = np.max(np.abs(np.linalg.eigvals(np.nan_to_num(A))), axis=-1)
-                ok = np.all(np.isfinite(G), axis=(-2, -1)) & (rho < self.rho_max)
+                ok = np.all(np.isfinite(G), axis=(-2, -1))
+                if np.isfinite(self.rho_max):
+                    ok &= spectral_radius_bound(A) < self.rho_max
                 return A, B, c, ok
             F = G[..., :, :nx]
             Gr = G[..., :, nx:nx + nr]
             cf = G[..., :, -1] if self.affine else np.zeros(b + (nx,))
             Fn = np.nan_to_num(F)
-            rho = np.max(np.abs(np.linalg.eigvals(Fn)), axis=-1)
-            ok = np.all(np.isfinite(G), axis=(-2, -1)) & (rho < min(self.rho_max, 1.0))
+            # The steady-state inversion needs a stable identified loop: rho(F) < 1 always.
+            ok = np.all(np.isfinite(G), axis=(-2, -1)) & (spectral_radius_bound(Fn) < min(self.rho_max, 1.0))
             IF = np.eye(nx) - Fn
             IF = np.where(ok[..., None, None], IF, np.eye(nx))
             Sinv = np.linalg.solve(IF, np.concatenate([np.nan_to_num(Gr), np.nan_to_num(cf)[..., None]], axis=-1))
             H = Sinv[..., self.output_index, :nr]
             h0 = Sinv[..., self.output_index, nr]
-            cond = np.linalg.cond(np.where(ok[..., None, None], H, np.eye(nr)))
-            ok &= cond < self.cond_max
-            Hinv = np.linalg.inv(np.where(ok[..., None, None], H, np.eye(nr)))
+            Hs = np.where(ok[..., None, None], H, np.eye(nr))
+            Hinv = np.linalg.inv(Hs)
+            # Frobenius condition number (>= the 2-norm one, within a factor n_ref).
+            cond = np.linalg.norm(Hs, axis=(-2, -1)) * np.linalg.norm(Hinv, axis=(-2, -1))
+            ok &= np.isfinite(cond) & (cond < self.cond_max)
             a = self.smoothing
             A = np.broadcast_to((1 - a) * np.eye(nr), b + (nr, nr)).copy()
             B = a * Hinv
@@ -349,7 +415,8 @@ class DHC:
                 self._initialised = True
                 self._init_fit()
             elif getattr(self, "_initialised", False):
-                G, full = self._ls.solve(self.rtol)
+                # With the rank check on, a deficient instance keeps its model: no pseudo-inverse needed.
+                G, full = self._ls.solve(self.rtol, min_norm=not self.rank_check)
                 self._adopt(G, full, self.rank_check)
         # ---- refinement
         in_init = not getattr(self, "_initialised", False)
