@@ -42,7 +42,7 @@ from .firmware import Mellinger, MocapKalman, PIDCascade, PIDGains
 __all__ = [
     "ROTOR_RADIUS", "OBSTACLE_HEIGHT", "CONTROLLERS", "GroundConfig", "validate_study", "flight_table",
     "flight_seed", "draw_variations", "reference", "fly", "deviation_metrics", "run_study", "CSV_COLUMNS",
-    "write_example_log",
+    "write_example_log", "setup_study", "headlines", "structure_name", "STRUCTURES",
 ]
 
 ROTOR_RADIUS = 0.023  # m, the paper's r
@@ -510,3 +510,93 @@ def write_example_log(path, controller="geometric", dhc=True, clearance_r=1.0, s
                 speed_mps=speed, seed=seed, k_ge=config.k_ge, obstacle_x=f"{config.obstacle.x_start:g}-{config.obstacle.x_end:g}",
                 rate_hz=rate)
     return save_log(path, data, comments, meta)
+
+
+def setup_study(clearances_r, speeds, n_trials, controllers, seed, k_ge=1.0, log_path=None, n_procs=2,
+                run_ablation=True, ablation_trials=3, ablation_speeds=(0.6, 1.2), ablation_rates=(100.0, 20.0),
+                log_decimate=2, **config_kw):
+    """Validate every parameter of the notebook before any work; return them normalised.
+
+    ``config_kw`` are :class:`GroundConfig` fields (each validated there). Raises
+    :class:`ValueError` naming the parameter and what is accepted.
+    """
+    fields = set(GroundConfig.__dataclass_fields__)
+    unknown = set(config_kw) - fields
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {sorted(unknown)}; accepted GroundConfig fields: {sorted(fields)}")
+    for name, v in config_kw.items():
+        default = GroundConfig.__dataclass_fields__[name].default
+        if isinstance(default, bool) and not isinstance(v, bool):
+            raise ValueError(f"{name} must be True or False; got {v!r}")
+        if isinstance(default, float) and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            raise ValueError(f"{name} must be a number; got {v!r}")
+    if isinstance(k_ge, bool) or not isinstance(k_ge, (int, float)):
+        raise ValueError(f"k_ge must be a number >= 0; got {k_ge!r}")
+    config = GroundConfig(k_ge=float(k_ge), **{k: (float(v) if isinstance(v, int) and not isinstance(v, bool) else v)
+                                              for k, v in config_kw.items()})
+    clearances, speeds, n_trials, controllers, seed = validate_study(
+        clearances_r, speeds, n_trials, controllers, seed, config, log_path)
+    n_procs = check_int("n_procs", n_procs, minimum=1)
+    if not isinstance(run_ablation, bool):
+        raise ValueError(f"run_ablation must be True or False; got {run_ablation!r}")
+    ablation_trials = check_int("ablation_trials", ablation_trials, minimum=1)
+    _, ablation_speeds, _, _, _ = validate_study([1.0], ablation_speeds, 1, ["pid"], 0, config)
+    if isinstance(ablation_rates, (str, bytes)) or np.isscalar(ablation_rates):
+        ablation_rates = [ablation_rates]
+    try:
+        ablation_rates = [float(r) for r in ablation_rates]
+    except (TypeError, ValueError):
+        raise ValueError(f"ablation_rates must be a list of DHC rates in Hz; got {ablation_rates!r}") from None
+    for r in ablation_rates:
+        replace(config, dhc_rate=float(r))  # raises naming dhc_rate if it does not divide the setpoint rate
+    log_decimate = check_int("log_decimate", log_decimate, minimum=1)
+    return dict(clearances_r=clearances, speeds=speeds, n_trials=n_trials, controllers=controllers, seed=seed,
+                config=config, log_path=None if log_path in (None, "") else str(log_path), n_procs=n_procs,
+                run_ablation=run_ablation, ablation_trials=ablation_trials, ablation_speeds=ablation_speeds,
+                ablation_rates=ablation_rates, log_decimate=log_decimate)
+
+
+STRUCTURES = (("pid", False), ("pid", True), ("geometric", False), ("geometric", True))
+
+
+def structure_name(controller, dhc) -> str:
+    """``pid``, ``pid+dhc``, ``geometric``, ``geometric+dhc`` (the keys of plotting.COLORS)."""
+    return f"{controller}+dhc" if dhc else controller
+
+
+def headlines(results: pd.DataFrame) -> dict:
+    """Headline numbers: deviations per structure, DHC ratios (no-DHC / DHC, > 1 = DHC helps), claim checks."""
+    df = results.copy()
+    df["structure"] = [structure_name(c, d) for c, d in zip(df["controller"], df["dhc"])]
+    out = {"n_flights": int(len(df)), "n_crashed": {k: int(v) for k, v in df.groupby("structure")["crashed"].sum().items()}}
+    dmin = float(df["clearance_r"].min())
+    low = df[df["clearance_r"] == dmin]
+    out["clearance_low_r"] = dmin
+    out["mean_dev_obstacle_low_clearance_m"] = {k: float(v) for k, v in low.groupby("structure")["mean_dev_obstacle"].mean().items()}
+    out["mean_dev_obstacle_m"] = {k: float(v) for k, v in df.groupby("structure")["mean_dev_obstacle"].mean().items()}
+    ratios, paired, speed_trend = {}, {}, {}
+    for ctrl in df["controller"].unique():
+        base = df[(df.controller == ctrl) & ~df.dhc].set_index(["clearance_r", "speed", "trial"])
+        wd = df[(df.controller == ctrl) & df.dhc].set_index(["clearance_r", "speed", "trial"])
+        if wd.empty or base.empty:
+            continue
+        j = base[["mean_dev_obstacle"]].join(wd[["mean_dev_obstacle"]], rsuffix="_dhc", how="inner")
+        g = j.groupby(level=[0, 1]).mean()
+        r = g["mean_dev_obstacle"] / g["mean_dev_obstacle_dhc"]
+        ratios[ctrl] = {f"d={c:g}r": {f"v={v:g}": float(r.loc[(c, v)]) for v in r.loc[c].index}
+                        for c in r.index.get_level_values(0).unique()}
+        by_c = j.groupby(level=0).mean()
+        ratios[ctrl]["by_clearance"] = {f"d={c:g}r": float(by_c.loc[c, "mean_dev_obstacle"] / by_c.loc[c, "mean_dev_obstacle_dhc"])
+                                        for c in by_c.index}
+        jj = j.dropna()
+        paired[ctrl] = float(np.mean(jj["mean_dev_obstacle_dhc"] < jj["mean_dev_obstacle"])) if len(jj) else float("nan")
+        # Claim "DHC helps more at higher speed": rank correlation of the ratio with speed, per clearance.
+        sp = {}
+        for c in r.index.get_level_values(0).unique():
+            rc = r.loc[c].dropna()
+            sp[f"d={c:g}r"] = float(pd.Series(rc.values).corr(pd.Series(rc.index.values), method="spearman")) if len(rc) > 2 else float("nan")
+        speed_trend[ctrl] = sp
+    out["dhc_ratio_mean_dev_obstacle"] = ratios
+    out["dhc_paired_fraction_improved"] = paired
+    out["dhc_ratio_speed_spearman"] = speed_trend
+    return out

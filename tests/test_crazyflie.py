@@ -1,0 +1,115 @@
+"""The Crazyflie plant: hover trim, ground-effect geometry, vectorisation, freezing, validation."""
+import numpy as np
+import pytest
+
+from dhc_study.crazyflie import (GRAVITY, Crazyflie, GroundEffect, Obstacle, Vehicle, disk_fraction_over,
+                                 ground_effect_ratio, pwm_to_thrust, thrust_to_pwm)
+from dhc_study.firmware import Mellinger, PIDCascade
+from dhc_study.crazyflie import quat_to_euler_deg
+
+
+def test_thrust_map_inverse_and_hover_pwm():
+    pwm = np.array([20000.0, 36000.0, 41437.0, 60000.0])
+    assert np.allclose(thrust_to_pwm(pwm_to_thrust(pwm)), pwm)
+    # Fact sheet: hover PWM about 39 100 for 30 g with the Förster map.
+    assert abs(thrust_to_pwm(0.030 * GRAVITY / 4) - 39100) < 300
+
+
+def test_cheeseman_bennett_values():
+    R = 0.023
+    # Fact sheet: +6.7 % / +1.6 % / +0.7 % at d = r, 2r, 3r (hover).
+    for d, inc in [(1, 0.067), (2, 0.016), (3, 0.007)]:
+        assert ground_effect_ratio(d * R, R) - 1 == pytest.approx(inc, abs=0.0015)
+    assert ground_effect_ratio(0.02, R, k_ge=0.0) == 1.0
+
+
+def test_disk_fraction_edges():
+    ob = Obstacle(x_start=1.0, length=1.0, width=10.0)
+    R = 0.023
+    f = disk_fraction_over(np.array([1.0 - 2 * R, 1.0, 1.5, 2.0, 2.0 + 2 * R]), np.zeros(5), R, ob)
+    assert np.allclose(f, [0.0, 0.5, 1.0, 0.5, 0.0])
+    xs = np.linspace(1.0 - R, 1.0 + R, 21)
+    fx = disk_fraction_over(xs, np.zeros_like(xs), R, ob)
+    assert np.all(np.diff(fx) > 0)  # smooth, monotone switch-on over +-R
+
+
+def _plant_hover(n=3, **kw):
+    cf = Crazyflie(n, obstacle=None, ground_effect=GroundEffect(model="none"), **kw)
+    cf.hover_at(np.tile([0.0, 0.0, 1.0], (n, 1)))
+    return cf
+
+
+def test_open_loop_hover_is_an_equilibrium():
+    cf = _plant_hover(mass=[0.028, 0.030, 0.032])
+    pwm = np.repeat(thrust_to_pwm(cf.mass * GRAVITY / 4)[:, None], 4, axis=1)
+    for _ in range(200):
+        cf.step(pwm)
+    assert np.allclose(cf.state[:, 0:3], [0, 0, 1.0], atol=1e-9)
+    assert np.allclose(cf.state[:, 13:17].sum(1), cf.mass * GRAVITY)
+
+
+@pytest.mark.parametrize("controller", ["pid", "geometric"])
+def test_closed_loop_hover_thrust_equals_weight(controller):
+    n = 2
+    cf = _plant_hover(n, mass=[0.029, 0.031])
+    hover = thrust_to_pwm(0.030 * GRAVITY / 4)
+    ctrl = PIDCascade(n, hover_pwm=hover) if controller == "pid" else Mellinger(n)
+    sp = np.tile([0.0, 0.0, 1.0], (n, 1))
+    zeros = np.zeros((n, 3))
+    pwm = np.full((n, 4), hover)
+    thrust = []
+    for i in range(4000):
+        s = cf.state
+        if controller == "pid":
+            if i % 10 == 0:
+                ctrl.position_update(sp, zeros, s[:, 0:3], s[:, 3:6], quat_to_euler_deg(s[:, 6:10])[:, 2])
+            if i % 2 == 0:
+                pwm = ctrl.attitude_update(quat_to_euler_deg(s[:, 6:10]), np.degrees(s[:, 10:13]))
+        elif i % 2 == 0:
+            pwm = ctrl.update(sp, zeros, zeros, 0.0, s[:, 0:3], s[:, 3:6], s[:, 6:10], s[:, 10:13])
+        cf.step(pwm)
+        if i >= 3000:
+            thrust.append(cf.state[:, 13:17].sum(1))
+    assert np.allclose(np.mean(thrust, axis=0), cf.mass * GRAVITY, rtol=2e-3)
+    assert np.all(np.abs(cf.state[:, 2] - 1.0) < 0.03)
+
+
+def test_partial_ground_effect_gives_a_pitching_moment():
+    # Front rotors over the obstacle, rear ones not: more thrust in front -> nose-up torque (-y).
+    ob = Obstacle(height=0.29, x_start=0.0, length=1.0, width=1.0)
+    cf = Crazyflie(1, obstacle=ob)
+    cf.hover_at(np.array([[0.0, 0.0, 0.313]]))
+    ratio = cf.update_ground_effect()[0]
+    front, rear = ratio[[0, 3]], ratio[[1, 2]]
+    assert np.all(front > 1.03) and np.all(rear < 1.01)
+    d = cf._deriv(np.ascontiguousarray(cf.state.T), np.ascontiguousarray(cf.state[:, 13:17].T))
+    assert d[11, 0] < 0
+
+
+def test_batch_equals_single_flights_and_freezing():
+    masses = [0.029, 0.030, 0.031]
+    cf = Crazyflie(3, mass=masses, k_ge=[0.5, 1.0, 2.0])
+    start = np.array([[0.6, 0.0, 0.313]] * 3)
+    cf.hover_at(start)
+    pwm = np.full((3, 4), 39000.0) + np.array([[0, 100, 0, -100]])
+    active = np.array([True, True, False])
+    for _ in range(300):
+        cf.step(pwm, active=active)
+    assert np.array_equal(cf.state[2, 0:3], start[2])  # frozen flight untouched
+    for j in range(2):
+        one = Crazyflie(1, mass=masses[j], k_ge=[0.5, 1.0][j])
+        one.hover_at(start[j:j + 1])
+        for _ in range(300):
+            one.step(pwm[j:j + 1])
+        assert np.allclose(one.state[0], cf.state[j], rtol=0, atol=1e-12)
+
+
+def test_bad_parameters_raise_naming_them():
+    with pytest.raises(ValueError, match="mass"):
+        Vehicle(mass=-0.03)
+    with pytest.raises(ValueError, match="thrust_map"):
+        Vehicle(thrust_map="rpm")
+    with pytest.raises(ValueError, match="length"):
+        Obstacle(length=0.0)
+    with pytest.raises(ValueError, match="k_ge"):
+        Crazyflie(2, k_ge=[1.0, -1.0])
