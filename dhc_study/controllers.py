@@ -106,7 +106,7 @@ class MPC:
     R : sequence of 2 floats, default :data:`DEFAULT_R` (on the normalised inputs).
     pitch_bound : float, default pi/2
         :math:`\bar\phi` (paper: pitch in :math:`[-\pi/2, \pi/2]`).
-    eps : float, default 1e-6
+    eps : float, default 1e-7
         OSQP absolute and relative tolerances. Polishing is off: OSQP 1.1 prints a line on
         every polish that finds no active set, and at this tolerance the unpolished first
         input agrees with the cvxpy solution to < 1e-4 relative (tested).
@@ -123,7 +123,7 @@ class MPC:
     """
 
     def __init__(self, dt: float = 0.05, horizon: int = 10, control_horizon: int = 2, Q=DEFAULT_Q,
-                 R=DEFAULT_R, pitch_bound: float = np.pi / 2, eps: float = 1e-6):
+                 R=DEFAULT_R, pitch_bound: float = np.pi / 2, eps: float = 1e-7):
         self.dt = check_positive("dt", dt)
         self.horizon = check_int("horizon", horizon, minimum=1)
         self.control_horizon = check_int("control_horizon", control_horizon, minimum=1)

@@ -76,7 +76,7 @@ VARIANTS = {
 
 
 def spectral_radius_bound(F, squarings: int = 10):
-    """Upper bound :math:`\|F^{2^J}\|_F^{1/2^J} \ge \rho(F)` by repeated squaring (batched).
+    r"""Upper bound :math:`\|F^{2^J}\|_F^{1/2^J} \ge \rho(F)` by repeated squaring (batched).
 
     Gelfand's formula: the bound tends to the spectral radius as ``J`` grows; with J = 10 a
     non-normal factor (eigenvector condition number) of 1e3 inflates it by less than 0.7 %.
