@@ -147,6 +147,8 @@ class MPC:
         self.D = np.array([M_NOM, IXX_NOM])
         self._Mx = 2.0 * self.F @ self.Phi
         self._Mr = -2.0 * self.F @ np.tile(np.eye(6), (self.horizon, 1))
+        self._Mall = np.vstack([self._Mx, self.Phi[2::6]])          # [q from x; free pitch]
+        self._raw = None
         self.eps = float(eps)
         self._osqp = None
         self._P_scale = None
@@ -192,6 +194,25 @@ class MPC:
         self._SOLVED = osqp.SolverStatus.OSQP_SOLVED if hasattr(osqp, "SolverStatus") else None
         self._P_scale = None if scale is None else np.array(scale, float)
 
+    def _step_fast(self, x, r):
+        """Hot path of the single-trial step (nominal model, compiled OSQP object): one matrix-vector
+        product gives q and the predicted free pitch, then update q, l, u and solve warm-started."""
+        qp = self._Mall @ x
+        q = qp[:self.nv] + self._Mr @ r
+        pp = qp[self.nv:]
+        raw = self._raw
+        raw.update_data_vec(q=q, l=-self.pitch_bound - pp, u=self.pitch_bound - pp)
+        raw.solve()
+        if raw.info.status_val != self._SOLVED:
+            self.last_status = raw.info.status
+            self.n_failed += 1
+            u = np.zeros(2) if self._u_last is None else self._u_last
+        else:
+            self.last_status = "solved"
+            u = raw.solution.x[:2] * self.D
+        self._u_last = u
+        return u
+
     def _solve_one(self, x, r, scale=None):
         """OSQP solve for one trial; returns (w or None, status)."""
         if self._osqp is None:
@@ -231,8 +252,12 @@ class MPC:
         x = np.asarray(x, float)
         if x.ndim == 1:
             # One trial: a non-finite state is bad input (in a batch it is a diverged trial).
-            if x.shape != (6,) or not np.all(np.isfinite(x)):
+            if x.shape != (6,) or not np.isfinite(x).all():
                 raise ValueError(f"x must be a finite state of shape (6,); got {x.tolist()}")
+            if self._osqp is None:
+                self._setup(scale)
+            if scale is None and self._raw is not None and self._P_scale is None:
+                return self._step_fast(x, r)
             w, status = self._solve_one(x, np.asarray(r, float), scale)
             if w is None:
                 self.n_failed += 1
