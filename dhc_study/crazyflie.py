@@ -393,6 +393,18 @@ class Crazyflie:
         self.acc_ext[:] = (Rm * f_b[:, None, :]).sum(axis=2) * self._inv_mass[:, None]
         return self.acc_ext
 
+    def _hold_terms(self):
+        self.update_ground_effect()
+        self.update_drag()
+        self._ge_T = np.ascontiguousarray(self.ge_ratio.T)
+        self._acc_T = np.ascontiguousarray(self.acc_ext.T)
+
+    def state_derivative(self, pwm):
+        """The state derivative (N, 17) at the current state under motor commands ``pwm`` (N, 4)."""
+        self._hold_terms()
+        T_cmd = pwm_to_thrust(pwm, self.vehicle.thrust_map).T
+        return self._deriv(np.ascontiguousarray(self.state.T), np.ascontiguousarray(T_cmd)).T
+
     def step(self, pwm, dt=1e-3, active=None):
         """Advance by ``dt`` with the motor commands ``pwm`` (N, 4 counts) held.
 
@@ -406,10 +418,7 @@ class Crazyflie:
         """
         T_cmd = pwm_to_thrust(pwm, self.vehicle.thrust_map).T
         # Ground effect and drag are evaluated once per step and held through the RK4 stages.
-        self.update_ground_effect()
-        self.update_drag()
-        self._ge_T = np.ascontiguousarray(self.ge_ratio.T)
-        self._acc_T = np.ascontiguousarray(self.acc_ext.T)
+        self._hold_terms()
         s = self.state
         sT = np.ascontiguousarray(s.T)
         k1 = self._deriv(sT, T_cmd)

@@ -411,8 +411,15 @@ def fly(controller, speed, height, seeds, config: GroundConfig = GroundConfig(),
     return dict(t=rec_t, crashed=crashed, t_line=t_line, mass=mass, k_ge=kge, **rec)
 
 
-def deviation_metrics(result, height, config: GroundConfig = GroundConfig(), end_tol=0.05):
-    """Mean/max |z - h| over the obstacle and RMS of z - h over the line, per flight (NaN if crashed)."""
+def deviation_metrics(result, height, config: GroundConfig = GroundConfig(), end_tol=0.05, with_rise=False,
+                      pre_window=0.4):
+    """Mean/max |z - h| over the obstacle and RMS of z - h over the line, per flight (NaN if crashed).
+
+    With ``with_rise`` also returns the **rise over the obstacle**: mean z over the obstacle minus
+    mean z over the ``pre_window`` m of line before it. It isolates what the obstacle does from a
+    steady height offset (e.g. Mellinger's assumed 32 g against a 30 g plant), which the absolute
+    deviations mix together.
+    """
     t, x, z = result["t"], result["x"], result["z"]
     h = np.asarray(height, float)[:, None]
     obs = config.obstacle
@@ -431,19 +438,30 @@ def deviation_metrics(result, height, config: GroundConfig = GroundConfig(), end
         rms = np.sqrt(np.nansum(np.where(on_line, err ** 2, 0), 1) / on_line.sum(1))
     bad = result["crashed"]
     mean_obs[bad] = max_obs[bad] = rms[bad] = np.nan
-    return mean_obs, max_obs, rms
+    if not with_rise:
+        return mean_obs, max_obs, rms
+    pre = after & (x >= obs.x_start - pre_window) & (x < obs.x_start - 0.05) & np.isfinite(err)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z_pre = np.nansum(np.where(pre, z, 0), 1) / pre.sum(1)
+        z_over = np.nansum(np.where(over, z, 0), 1) / over.sum(1)
+    rise = z_over - z_pre
+    rise[bad] = np.nan
+    return mean_obs, max_obs, rms, rise
 
 
 def _run_group(args):
     controller, table, config, keep_traces = args
     res = fly(controller, table["speed"].to_numpy(), table["height"].to_numpy(), table["seed"].to_numpy(),
               config, dhc=table["dhc"].to_numpy())
-    mean_obs, max_obs, rms = deviation_metrics(res, table["height"].to_numpy(), config)
+    mean_obs, max_obs, rms, rise = deviation_metrics(res, table["height"].to_numpy(), config, with_rise=True)
     out = table.copy()
     out["mean_dev_obstacle"], out["max_dev_obstacle"], out["rms_dev"] = mean_obs, max_obs, rms
+    out["rise_obstacle"] = rise
     out["crashed"] = res["crashed"]
     keep = np.flatnonzero(table["trial"].to_numpy() == 0) if keep_traces else np.array([], int)
-    traces = {i: {k: res[k][j] for k in ("x", "z", "z_sp", "x_ref")} for i, j in zip(table.index[keep], keep)}
+    # Traces from the start of the line (the hover settle and DHC's initialisation are left out).
+    on = res["t"] >= config.t_settle - 0.05
+    traces = {i: {k: res[k][j][on] for k in ("x", "z", "z_sp", "x_ref")} for i, j in zip(table.index[keep], keep)}
     return out, traces, res["t"]
 
 
@@ -479,7 +497,8 @@ def run_study(table: pd.DataFrame, config: GroundConfig = GroundConfig(), n_proc
     traces = {}
     for o in outs:
         traces.update(o[1])
-    return results, traces, outs[0][2]
+    t = outs[0][2]
+    return results, traces, t[t >= config.t_settle - 0.05]
 
 
 def write_example_log(path, controller="geometric", dhc=True, clearance_r=1.0, speed=1.4, seed=0, rate=50.0,
@@ -574,6 +593,10 @@ def headlines(results: pd.DataFrame) -> dict:
     out["clearance_low_r"] = dmin
     out["mean_dev_obstacle_low_clearance_m"] = {k: float(v) for k, v in low.groupby("structure")["mean_dev_obstacle"].mean().items()}
     out["mean_dev_obstacle_m"] = {k: float(v) for k, v in df.groupby("structure")["mean_dev_obstacle"].mean().items()}
+    if "rise_obstacle" in df:
+        out["rise_obstacle_m"] = {f"d={c:g}r": {k: float(v) for k, v in g.groupby("structure")["rise_obstacle"].mean().items()}
+                                  for c, g in df.groupby("clearance_r")}
+    out["rms_dev_m"] = {k: float(v) for k, v in df.groupby("structure")["rms_dev"].mean().items()}
     ratios, paired, speed_trend = {}, {}, {}
     for ctrl in df["controller"].unique():
         base = df[(df.controller == ctrl) & ~df.dhc].set_index(["clearance_r", "speed", "trial"])

@@ -82,8 +82,8 @@ def test_partial_ground_effect_gives_a_pitching_moment():
     ratio = cf.update_ground_effect()[0]
     front, rear = ratio[[0, 3]], ratio[[1, 2]]
     assert np.all(front > 1.03) and np.all(rear < 1.01)
-    d = cf._deriv(np.ascontiguousarray(cf.state.T), np.ascontiguousarray(cf.state[:, 13:17].T))
-    assert d[11, 0] < 0
+    d = cf.state_derivative(thrust_to_pwm(cf.state[:, 13:17]))
+    assert d[0, 11] < 0
 
 
 def test_batch_equals_single_flights_and_freezing():

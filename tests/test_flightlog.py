@@ -43,7 +43,7 @@ def _write(tmp_path, text):
 def test_malformed_logs_name_row_and_column(tmp_path):
     head = "# comment\nt,x,y,z,x_sp,y_sp,z_sp\n"
     good = "0.00,0,0,0.3,0,0,0.3\n0.01,0,0,0.3,0,0,0.3\n"
-    with pytest.raises(ValueError, match=r"row 4, column 'z'"):
+    with pytest.raises(ValueError, match=r"row 5, column 'z'"):
         flightlog.load_log(_write(tmp_path, head + good + "0.02,0,0,abc,0,0,0.3\n"))
     with pytest.raises(ValueError, match=r"row 5, column 't'"):
         flightlog.load_log(_write(tmp_path, head + good + "0.005,0,0,0.3,0,0,0.3\n"))
