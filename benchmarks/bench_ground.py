@@ -1,0 +1,112 @@
+"""Benchmark of the ground-effect simulator: vectorised batches against one flight at a time.
+
+Measures simulated flight-seconds per wall-second for
+
+* the baseline: one flight per ``fly`` call (a Python loop over flights),
+* one vectorised batch of ``N`` flights per call (N = 16, 90, 360),
+* the full study (720 flights: 3 clearances x 6 speeds x 4 structures x 10 trials) through
+  ``run_study`` on 2 processes (skipped with ``BENCH_GROUND_FULL=0``).
+
+Medians of repeated runs, ratios against the baseline measured in the same run. Writes
+``benchmarks/results/ground.json`` and ``ground.md``.
+"""
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # before numpy is imported
+
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+import numpy as np  # noqa: E402
+
+
+def _flights(n, cfg):
+    from dhc_study import ground
+
+    speeds = np.resize([0.4, 0.8, 1.2, 1.4], n)
+    heights = np.resize(ground.OBSTACLE_HEIGHT + ground.ROTOR_RADIUS * np.array([1, 2, 3]), n)
+    dhc = np.resize([False, True], n)
+    seeds = np.arange(n)
+    return speeds, heights, dhc, seeds
+
+
+def _time(fn, repeats):
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return float(np.median(out)), out
+
+
+def main():
+    from dhc_study import ground
+    from dhc_study.io import write_json, write_text
+
+    # Short flights (0.5 s hover, no hold) keep the benchmark quick; the cost per simulated second
+    # does not depend on the flight's phase.
+    cfg = ground.GroundConfig(t_settle=0.5, t_tail=0.0)
+    rows = []
+
+    def run_batch(n, controller):
+        sp, h, dhc, seeds = _flights(n, cfg)
+        sim = float(np.sum(cfg.duration(sp)))
+        return sim, lambda: ground.fly(controller, sp, h, seeds, cfg, dhc=dhc)
+
+    for controller in ("pid", "geometric"):
+        # Baseline: 4 flights, one per call.
+        sp, h, dhc, seeds = _flights(4, cfg)
+        sim = float(np.sum(cfg.duration(sp)))
+
+        def loop():
+            for j in range(4):
+                ground.fly(controller, sp[j:j + 1], h[j:j + 1], seeds[j:j + 1], cfg, dhc=dhc[j:j + 1])
+
+        med, raw = _time(loop, 3)
+        base = sim / med
+        rows.append(dict(controller=controller, case="one flight per call (baseline)", flights=4, median_s=med,
+                         flight_s_per_wall_s=base, ratio=1.0, runs=raw))
+        for n in (16, 90, 360):
+            sim, fn = run_batch(n, controller)
+            med, raw = _time(fn, 3 if n < 360 else 1)
+            rows.append(dict(controller=controller, case=f"vectorised batch of {n}", flights=n, median_s=med,
+                             flight_s_per_wall_s=sim / med, ratio=(sim / med) / base, runs=raw))
+
+    full = None
+    if os.environ.get("BENCH_GROUND_FULL", "1") != "0":
+        full_cfg = ground.GroundConfig(dhc_options={"max_correction": 0.03})
+        table = ground.flight_table([1, 2, 3], [0.4, 0.6, 0.8, 1.0, 1.2, 1.4], 10, ["pid", "geometric"], 0)
+        sim = float(np.sum(full_cfg.duration(table["speed"].to_numpy())))
+        med, raw = _time(lambda: ground.run_study(table, full_cfg, n_procs=2, keep_traces=False), 1)
+        full = dict(flights=len(table), wall_s=med, simulated_s=sim, flight_s_per_wall_s=sim / med, n_procs=2)
+
+    lines = ["## Ground-effect simulator (`bench_ground.py`)", "",
+             "Simulated flight-seconds per wall-second (RK4 at 1 kHz, firmware loops, mocap filter, DHC on half "
+             "the flights); ratio against one flight per call, measured in the same run.", "",
+             "| controller | case | flights | median wall (s) | flight-s / wall-s | ratio |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['controller']} | {r['case']} | {r['flights']} | {r['median_s']:.2f} | "
+                     f"{r['flight_s_per_wall_s']:.1f} | {r['ratio']:.1f}x |")
+    if full:
+        lines += ["", f"Full study: {full['flights']} flights ({full['simulated_s']:.0f} simulated s) in "
+                      f"**{full['wall_s']:.1f} s** on {full['n_procs']} processes "
+                      f"({full['flight_s_per_wall_s']:.0f} flight-s per wall-s; target <= 60 s)."]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    results = HERE / "results"
+    write_json(results / "ground.json", dict(rows=rows, full_study=full, cpu_count=os.cpu_count()))
+    write_text(results / "ground.md", text)
+    return rows, full
+
+
+if __name__ == "__main__":
+    main()
