@@ -184,7 +184,7 @@ class MPC:
         q, l, u = self.qlu(np.zeros(6), np.zeros(6))
         self._osqp = osqp.OSQP()
         self._osqp.setup(P, q, sp.csc_matrix(self.Cphi), l, u, verbose=False, eps_abs=self.eps,
-                         eps_rel=self.eps, polishing=False, warm_starting=True, max_iter=10000,
+                         eps_rel=self.eps, polishing=False, warm_starting=True, max_iter=1000,
                          check_termination=5)
         # The public wrapper's update()/solve() spend ~45 us per call in Python bookkeeping
         # (derivative caches, a fresh results namespace); the compiled solver object it wraps

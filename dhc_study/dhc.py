@@ -69,7 +69,7 @@ VARIANTS = {
                     regularization=0.0, init_rank_check=True, rank_check=True, rho_max=0.99,
                     smoothing=1.0, max_correction=None),
     # Recommended: forward closed-loop model, inverted at steady state.
-    "DHC": dict(init_factor=4, model="forward", x_index="k+1", excitation=0.05, affine=True, forgetting=1.0,
+    "DHC": dict(init_factor=4, model="forward", x_index="k+1", excitation=0.05, affine=True, forgetting=0.95,
                 regularization=0.0, init_rank_check=True, rank_check=True, rho_max=0.999,
                 smoothing=1.0, max_correction=None),
 }
@@ -97,6 +97,24 @@ def spectral_radius_bound(F, squarings: int = 10):
         B = B / np.where(s > 0, s, 1.0)[..., None, None]
     rho = np.exp(logc / 2 ** squarings)
     return np.where(bad, np.inf, np.where(zero, 0.0, rho))
+
+
+def _safe_solve(A, B):
+    """Batched ``solve(A, B)`` that never raises: singular instances get NaN and ok = False."""
+    try:
+        return np.linalg.solve(A, B), np.ones(A.shape[:-2], bool)
+    except np.linalg.LinAlgError:
+        flatA = A.reshape((-1,) + A.shape[-2:])
+        flatB = np.broadcast_to(B, A.shape[:-2] + B.shape[-2:]).reshape((-1,) + B.shape[-2:])
+        X = np.full(flatB.shape, np.nan)
+        ok = np.zeros(flatA.shape[0], bool)
+        for i in range(flatA.shape[0]):
+            try:
+                X[i] = np.linalg.solve(flatA[i], flatB[i])
+                ok[i] = True
+            except np.linalg.LinAlgError:
+                pass
+        return X.reshape(A.shape[:-2] + B.shape[-2:]), ok.reshape(A.shape[:-2])
 
 
 class _SqrtLS:
@@ -203,7 +221,12 @@ class DHC:
     affine : bool
         Append a constant regressor (captures offsets such as the thrust bias).
     forgetting : float in (0, 1]
-        Exponential forgetting of old data (1 = all data, as the paper).
+        Exponential forgetting of old data (1 = all data, as the paper). "DHC": 0.95 (memory
+        ~20 periods): the early transient, where the low-level loop saturates (and, on the
+        nonlinear plant, is far from hover), is forgotten, so the model used at the set point is
+        the local one. Without persistent excitation the information in unexcited directions
+        decays; once a pivot falls below ``rtol`` the rank check stops refits and the last good
+        model is kept (set 1.0 for noisy data if that matters).
     regularization : float >= 0
         Ridge term added to the information matrix (0 = plain least squares).
     init_rank_check : bool
@@ -351,11 +374,15 @@ class DHC:
             ok = np.all(np.isfinite(G), axis=(-2, -1)) & (spectral_radius_bound(Fn) < min(self.rho_max, 1.0))
             IF = np.eye(nx) - Fn
             IF = np.where(ok[..., None, None], IF, np.eye(nx))
-            Sinv = np.linalg.solve(IF, np.concatenate([np.nan_to_num(Gr), np.nan_to_num(cf)[..., None]], axis=-1))
+            Sinv, ok_s = _safe_solve(IF, np.concatenate([np.nan_to_num(Gr), np.nan_to_num(cf)[..., None]], axis=-1))
+            ok &= ok_s & np.all(np.isfinite(Sinv), axis=(-2, -1))
+            Sinv = np.where(ok[..., None, None], Sinv, 0.0)
             H = Sinv[..., self.output_index, :nr]
             h0 = Sinv[..., self.output_index, nr]
             Hs = np.where(ok[..., None, None], H, np.eye(nr))
-            Hinv = np.linalg.inv(Hs)
+            Hinv, ok_h = _safe_solve(Hs, np.broadcast_to(np.eye(nr), Hs.shape))
+            ok &= ok_h
+            Hinv = np.where(ok[..., None, None], Hinv, np.eye(nr))
             # Frobenius condition number (>= the 2-norm one, within a factor n_ref).
             cond = np.linalg.norm(Hs, axis=(-2, -1)) * np.linalg.norm(Hinv, axis=(-2, -1))
             ok &= np.isfinite(cond) & (cond < self.cond_max)

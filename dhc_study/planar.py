@@ -221,8 +221,9 @@ def simulate(name: str, m, Ixx, cfg: PlanarConfig):
         for k in range(T):
             u = ctrl.step(x, r)
             x = plant.step(x, u, ctrl.m_ff)
-            # A diverged trial is a result, not an error: clamp overflow to NaN and go on.
-            x = np.where(np.abs(x) < 1e12, x, np.nan)
+            # A diverged trial is a result, not an error: beyond 1e6 (m, rad, per s) a state is
+            # set to NaN (the metrics' bound is 1e3 m), so controllers skip it from then on.
+            x = np.where(np.abs(x) < 1e6, x, np.nan)
             U[:, k] = u
             X[:, k + 1] = x
     return np.arange(T + 1) * cfg.dt, X, U, ctrl
@@ -413,28 +414,39 @@ def _color(name):
 
 
 def plot_trajectories(infos: dict, trials: pd.DataFrame, target=TARGET, controllers=None):
-    """y, z, phi against time for the representative trial of each case (columns = cases)."""
+    """y, z, phi and the z error against time for the representative trial of each case.
+
+    Axes are limited to the flight envelope, so a diverging controller (SFC) leaves the plot
+    instead of squashing the others; the bottom row shows :math:`|z - z_d|` on a log scale,
+    where the steady-state errors differ.
+    """
     from . import plotting
     cases = list(infos)
-    fig, axes = plotting.figure("page", 4.6, nrows=3, ncols=len(cases), sharex=True, squeeze=False)
+    fig, axes = plotting.figure("page", 5.6, nrows=4, ncols=len(cases), sharex=True, squeeze=False)
     for j, case in enumerate(cases):
         i = representative_trial(trials, case)
         row = trials[(trials["case"] == case) & (trials["trial"] == i)].iloc[0]
         for name, (t, X, U) in infos[case]["trajectories"].items():
             if controllers is not None and name not in controllers:
                 continue
+            kw = dict(ls=STYLES.get(name, "-"), color=_color(name), lw=1.0, label=name)
             for a, k in enumerate((0, 1, 2)):
-                axes[a, j].plot(t, X[i, :, k], STYLES.get(name, "-"), color=_color(name), lw=1.0, label=name)
+                axes[a, j].plot(t, X[i, :, k], **kw)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                axes[3, j].plot(t, np.maximum(np.abs(X[i, :, 1] - target[1]), 1e-12), **kw)
         for a, tv in enumerate((target[0], target[1])):
             axes[a, j].axhline(tv, color="0.6", lw=0.6, zorder=0)
         axes[2, j].axhline(np.pi / 2, color="0.6", lw=0.6, ls=":")
         axes[2, j].axhline(-np.pi / 2, color="0.6", lw=0.6, ls=":")
-        axes[0, j].set_title(f"{case}: trial {i}, m/m0={row['m'] / M_NOM:.2f}, Ixx/I0={row['Ixx'] / IXX_NOM:.2f}")
-        axes[2, j].set_xlabel("time (s)")
-    for a, lab in enumerate(("y (m)", "z (m)", r"$\phi$ (rad)")):
+        axes[0, j].set_ylim(-1.5, 5.0)
+        axes[1, j].set_ylim(-1.5, 7.0)
+        axes[2, j].set_ylim(-1.8, 1.8)
+        axes[3, j].set_yscale("log")
+        axes[3, j].set_ylim(1e-12, 1e1)
+        axes[0, j].set_title(f"{case}: trial {i}, m/m0 = {row['m'] / M_NOM:.2f}, Ixx/I0 = {row['Ixx'] / IXX_NOM:.2f}")
+        axes[3, j].set_xlabel("time (s)")
+    for a, lab in enumerate(("y (m)", "z (m)", r"$\phi$ (rad)", r"$|z - z_d|$ (m)")):
         axes[a, 0].set_ylabel(lab)
-    for ax in axes[2]:
-        ax.set_ylim(-1.8, 1.8)
     h, l = axes[0, 0].get_legend_handles_labels()
     fig.legend(h, l, loc="outside lower center", ncol=min(7, len(l)), frameon=False)
     return fig
@@ -457,10 +469,11 @@ def plot_sse(trials: pd.DataFrame, controllers=None, floor: float = 1e-12):
                 # CDF over all trials: unstable ones never reach 1 (the curve tops out below 1).
                 yv = np.arange(1, v.size + 1) / len(d)
                 axes[a, j].step(v, yv, where="post", color=_color(name), ls=STYLES.get(name, "-"), lw=1.0,
-                                label=f"{name} ({n_un} unstable)" if a == 0 else None)
+                                label=f"{name} ({n_un})" if a == 0 else None)
         axes[0, j].set_title(case)
         axes[1, j].set_xlabel(r"steady-state error $|x_{desired}-x_{steady}|$ (m)")
-        axes[0, j].legend(fontsize=6, loc="upper left", frameon=False)
+        axes[0, j].legend(fontsize=6, loc="upper left", frameon=False, title="controller (unstable trials)",
+                          title_fontsize=6)
     axes[0, 0].set_ylabel("fraction of trials\n(y axis)")
     axes[1, 0].set_ylabel("fraction of trials\n(z axis)")
     for ax in axes.flat:

@@ -11,7 +11,8 @@ COLUMNS = ["case", "sigma", "trial", "seed", "controller", "m", "Ixx", "stable",
 
 
 def test_notebook_small(tmp_path):
-    run_notebook("02_planar_quadrotor", tmp_path, n_trials=3, n_ablation_trials=2, n_workers=1, t_final=6.0)
+    run_notebook("02_planar_quadrotor", tmp_path, n_trials=3, n_ablation_trials=2, n_nonlinear_trials=2, n_workers=1,
+                 t_final=6.0)
     df = pd.read_csv(tmp_path / "data" / "planar_trials.csv")
     assert list(df.columns) == COLUMNS
     ctrls = {"SFC", "MPC", "MRAC", "DHC", "DHC-paper", "DHC-paper-pinv", "DHC-inverse"}
