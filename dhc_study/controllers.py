@@ -116,10 +116,13 @@ class MPC:
     Single trial, ``step(x (6,), r)``: the QP is set up once; each step updates only
     ``q, l, u`` and solves warm-started (the benchmarked path). Batched ``step(x (N, 6), r)``:
     the unconstrained minimiser is computed for all trials at once by one Cholesky solve;
-    trials whose predicted pitch violates the bound are re-solved with OSQP one by one, so the
-    result is the exact QP solution for every trial. A QP that OSQP fails to solve (status not
+    for trials whose predicted pitch violates the bound, the torque part of the QP (two
+    variables: the thrust and torque moves decouple, and the pitch rows involve only the torque)
+    is solved exactly by enumerating its KKT candidates, vectorised over trials (tested against
+    OSQP). For other control horizons the violating trials are re-solved with OSQP one by one. A QP that OSQP fails to solve (status not
     ``solved``) holds that trial's previous input; ``n_failed`` counts these and
-    ``last_status`` keeps the status string.
+    ``last_status`` keeps the status string. In a batch, a trial whose state already exceeds 1e3
+    (diverged by the metrics' definition) is not re-solved and also holds its last input.
     """
 
     def __init__(self, dt: float = 0.05, horizon: int = 10, control_horizon: int = 2, Q=DEFAULT_Q,
@@ -148,6 +151,12 @@ class MPC:
         self._Mx = 2.0 * self.F @ self.Phi
         self._Mr = -2.0 * self.F @ np.tile(np.eye(6), (self.horizon, 1))
         self._Mall = np.vstack([self._Mx, self.Phi[2::6]])          # [q from x; free pitch]
+        # Exact batched QP: thrust moves (even indices) and torque moves (odd) decouple (diagonal Q, the
+        # z and y-phi subsystems share no state), and the pitch rows involve only the torque moves.
+        zi, yi = np.arange(0, self.nv, 2), np.arange(1, self.nv, 2)
+        self._zi, self._yi = zi, yi
+        self._exact = (self.control_horizon == 2 and np.allclose(self.H0[np.ix_(zi, yi)], 0, atol=1e-12 * np.abs(self.H0).max())
+                       and np.allclose(self.Cphi[:, zi], 0))
         self._raw = None
         self.eps = float(eps)
         self._osqp = None
@@ -184,7 +193,7 @@ class MPC:
         q, l, u = self.qlu(np.zeros(6), np.zeros(6))
         self._osqp = osqp.OSQP()
         self._osqp.setup(P, q, sp.csc_matrix(self.Cphi), l, u, verbose=False, eps_abs=self.eps,
-                         eps_rel=self.eps, polishing=False, warm_starting=True, max_iter=1000,
+                         eps_rel=self.eps, polishing=False, warm_starting=True, max_iter=20000,
                          check_termination=5)
         # The public wrapper's update()/solve() spend ~45 us per call in Python bookkeeping
         # (derivative caches, a fresh results namespace); the compiled solver object it wraps
@@ -269,6 +278,52 @@ class MPC:
             return u
         return self._step_batch(x, r, scale)
 
+    def _exact_y(self, x, w, scale):
+        """Exact solution of the torque part of the QP for trials (n, .) whose pitch bound is active.
+
+        The torque sub-problem has two variables and 2N half-planes. A convex QP's optimum is a KKT
+        point: the free minimiser, the minimiser on one constraint line, or a vertex of two. Every
+        candidate is computed for all trials at once; the feasible one of lowest cost is the optimum.
+        Returns (w_y (n, 2), ok (n,)); ok False = infeasible (no candidate satisfies all bounds).
+        """
+        yi = self._yi
+        n = x.shape[0]
+        Rb = np.broadcast_to(self.Rbar[yi], (n, 2))
+        if scale is not None:
+            Rb = Rb / np.tile(scale[:, 1:2], (1, 2)) ** 2
+        P = 2.0 * (self.H0[np.ix_(yi, yi)][None] + Rb[:, :, None] * np.eye(2)[None])    # (n, 2, 2)
+        # Linear term of the torque part, from the unconstrained solution w_y0 = -P^-1 q_y.
+        q = -np.einsum("nij,nj->ni", P, w[:, yi])
+        C = self.Cphi[:, yi]                                                            # (N, 2)
+        pp = x @ self.Phiphi.T                                                          # (n, N)
+        Gm = np.concatenate([C, -C], axis=0)                                            # (2N, 2)
+        h = np.concatenate([self.pitch_bound - pp, self.pitch_bound + pp], axis=1)      # (n, 2N)
+        det = P[:, 0, 0] * P[:, 1, 1] - P[:, 0, 1] * P[:, 1, 0]
+        Pinv = np.stack([np.stack([P[:, 1, 1], -P[:, 0, 1]], -1), np.stack([-P[:, 1, 0], P[:, 0, 0]], -1)], 1) / det[:, None, None]
+        w0 = -np.einsum("nij,nj->ni", Pinv, q)                                          # (n, 2)
+        cands = [w0[:, None, :]]
+        PiG = np.einsum("nij,kj->nki", Pinv, Gm)                                        # (n, 2N, 2)
+        gPg = np.einsum("kj,nkj->nk", Gm, PiG)
+        lam = (h - w0 @ Gm.T) / gPg                                                     # (n, 2N)
+        cands.append(w0[:, None, :] + lam[..., None] * PiG)
+        ii, jj = np.triu_indices(Gm.shape[0], 1)
+        a, b = Gm[ii], Gm[jj]
+        d = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+        good = np.abs(d) > 1e-12 * np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+        a, b, d, ii, jj = a[good], b[good], d[good], ii[good], jj[good]
+        hi, hj = h[:, ii], h[:, jj]
+        vx = (hi * b[:, 1] - hj * a[:, 1]) / d
+        vy = (a[:, 0] * hj - b[:, 0] * hi) / d
+        cands.append(np.stack([vx, vy], axis=-1))
+        W = np.concatenate(cands, axis=1)                                               # (n, K, 2)
+        tol = 1e-9 * (1.0 + np.abs(h))
+        feas = np.all(np.einsum("kj,nmj->nmk", Gm, W) <= (h + tol)[:, None, :], axis=-1)   # (n, K)
+        cost = 0.5 * np.einsum("nmi,nij,nmj->nm", W, P, W) + np.einsum("ni,nmi->nm", q, W)
+        cost = np.where(feas, cost, np.inf)
+        best = np.argmin(cost, axis=1)
+        ok = np.isfinite(cost[np.arange(n), best])
+        return W[np.arange(n), best], ok
+
     def _step_batch(self, x, r, scale):
         N = x.shape[0]
         r = np.broadcast_to(np.asarray(r, float), (N, 6))
@@ -290,6 +345,29 @@ class MPC:
             w = np.linalg.solve(Ps, -q[..., None])[..., 0]
         pitch = xs @ self.Phiphi.T + w @ self.Cphi.T            # predicted pitch (N, horizon)
         viol = finite & np.any(np.abs(pitch) > self.pitch_bound, axis=1)
+        # A trial already beyond 1e3 (m, rad, per s) has diverged (the metrics' bound); re-solving its
+        # QP (typically infeasible, slowly) changes no result, so it holds its last input instead.
+        gone = viol & (np.max(np.abs(xs), axis=1) > 1e3)
+        if np.any(gone):
+            if self._u_last is None or self._u_last.shape != (N, 2):
+                self._u_last = np.zeros((N, 2))
+            self.n_failed += int(gone.sum())
+            w[gone] = np.concatenate([self._u_last[gone] * s[gone] / self.D, np.zeros((int(gone.sum()), self.nv - 2))],
+                                     axis=1)
+            viol &= ~gone
+        if np.any(viol) and self._exact:
+            if self._u_last is None or self._u_last.shape != (N, 2):
+                self._u_last = np.zeros((N, 2))
+            idx = np.flatnonzero(viol)
+            self.n_constrained += idx.size
+            wy, ok = self._exact_y(xs[idx], w[idx], s[idx] if scale is not None else None)
+            w[idx[:, None], self._yi[None, :]] = np.where(ok[:, None], wy, 0.0)
+            bad = idx[~ok]
+            self.n_failed += bad.size
+            if bad.size:
+                self.last_status = "primal infeasible"
+                w[bad] = np.concatenate([self._u_last[bad] * s[bad] / self.D, np.zeros((bad.size, self.nv - 2))], axis=1)
+            viol[:] = False
         if np.any(viol):
             if self._u_last is None or self._u_last.shape != (N, 2):
                 self._u_last = np.zeros((N, 2))

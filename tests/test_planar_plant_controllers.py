@@ -131,3 +131,24 @@ def test_mpc_failed_qp_holds_last_input_and_counts():
     u1 = mpc.step(np.array([0, 0, 1.0, 0, 0, 20.0]), TARGET)
     assert mpc.n_failed == 1 and mpc.last_status != "solved"
     np.testing.assert_array_equal(u1, u0)
+
+
+def test_exact_batched_qp_matches_osqp_including_infeasible():
+    rng = np.random.default_rng(11)
+    X = rng.normal(scale=[1, 1, 0.35, 1, 1, 2], size=(200, 6))
+    scale = rng.uniform(0.5, 2.0, size=(200, 2))
+    for sc in (None, scale):
+        mb = MPC(0.05, pitch_bound=0.4)
+        assert mb._exact
+        Ub = mb.step(X, TARGET, scale=sc)
+        n_cmp = n_inf = 0
+        for i in range(200):
+            ms = MPC(0.05, pitch_bound=0.4)
+            u = ms.step(X[i], TARGET, scale=None if sc is None else sc[i])
+            if ms.n_failed:          # OSQP: infeasible -> the batch must also have held (zero) input
+                n_inf += 1
+                np.testing.assert_array_equal(Ub[i], 0.0)
+            else:
+                n_cmp += 1
+                np.testing.assert_allclose(Ub[i], u, rtol=1e-4, atol=1e-6 * np.abs(u).max())
+        assert mb.n_constrained > 20 and n_inf == mb.n_failed and n_cmp > 100
