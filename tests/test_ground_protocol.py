@@ -47,7 +47,7 @@ def test_each_controller_rises_over_the_obstacle(controller, p_gain):
     # (k_ge = 2) at the clearance actually flown in hover before the line (Mellinger hovers high:
     # it assumes 32 g against the 30 g plant). The integrators shrink the flown rise below it.
     k_ge = 2.0
-    short = dict(t_settle=1.5, t_tail=0.0)
+    short = dict(t_settle=1.0, t_tail=0.0)
     with_ge, cfg, h = _fly(controller, k_ge, **short)
     no_ge, _, _ = _fly(controller, 0.0, **short)
     obs = cfg.obstacle
