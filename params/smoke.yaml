@@ -5,5 +5,10 @@
   n_snapshots: 8
   snapshot_grid: [4, 6, 9]
   snapshot_trials: 200
-02_planar_quadrotor: {}
+02_planar_quadrotor:
+  n_trials: 3
+  n_ablation_trials: 2
+  n_nonlinear_trials: 2
+  n_workers: 1
+  t_final: 6.0
 03_ground_effect_replay: {}
