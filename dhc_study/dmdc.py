@@ -245,6 +245,19 @@ def _small_batch_fit(Xb, Ub, Yb, batch, n, m, k, rtol):
     whose cost is a fixed number of numpy calls regardless of the batch size."""
     q = n + m
     N = int(np.prod(batch, dtype=int))
+    if N == 1:
+        # One refit (e.g. once per control step): a single LAPACK gelsd call gives the solution and
+        # the singular values of Omega together.
+        OmT = np.concatenate([Xb.reshape(n, k), Ub.reshape(m, k)], axis=0).T
+        YT = Yb.reshape(n, k).T
+        Z, _, _, s = np.linalg.lstsq(OmT, YT, rcond=rtol)
+        rk = int(np.sum(s > rtol * s[0]))
+        G = Z.T
+        resid = float(np.linalg.norm(YT - OmT @ Z))
+        cond = s[0] / s[-1] if rk == q else np.inf
+        G = G.reshape(batch + (n, q))
+        return DMDcFit(A=G[..., :n], B=G[..., n:], rank=np.full(batch, rk), cond=np.full(batch, cond),
+                       residual=np.full(batch, resid), singular_values=s.reshape(batch + (q,)), rtol=rtol)
     OmT = np.concatenate([Xb.reshape(N, n, k), Ub.reshape(N, m, k)], axis=-2).swapaxes(-1, -2)  # (N, k, q)
     YT = Yb.reshape(N, n, k).swapaxes(-1, -2)
     Q, R = np.linalg.qr(OmT)
