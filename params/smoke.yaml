@@ -11,4 +11,10 @@
   n_nonlinear_trials: 2
   n_workers: 1
   t_final: 6.0
-03_ground_effect_replay: {}
+03_ground_effect_replay:
+  clearances_r: [1]
+  speeds: [1.0]
+  n_trials: 1
+  run_ablation: false
+  sensitivity_k_ge: null
+  t_tail: 0.5
