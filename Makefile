@@ -40,6 +40,8 @@ SRC_03_ground_effect_replay := dhc_study/dmdc.py dhc_study/dhc.py dhc_study/craz
                                dhc_study/firmware.py dhc_study/flightlog.py dhc_study/ground.py
 
 EXECUTED := $(NOTEBOOKS:%=$(XDIR)/%.ipynb)
+# The numbers the README quotes, rendered from the notebooks' data/*_headlines.json.
+HEADLINES := $(OUT)/data/headlines.md
 
 .PHONY: help all test bench html check clean venv notebooks
 
@@ -57,7 +59,10 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test,bench,docs]'
 	@touch $@
 
-all: $(EXECUTED) ## run every notebook (PARAMS set) and regenerate data/ and figures/
+all: $(EXECUTED) $(HEADLINES) ## run every notebook (PARAMS set) and regenerate data/ and figures/
+
+$(HEADLINES): $(EXECUTED) dhc_study/headlines.py
+	$(PY) -m dhc_study.headlines "$(OUT)"
 
 notebooks: all
 

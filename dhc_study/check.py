@@ -16,7 +16,9 @@
   and library versions change them without changing any result).
 
 Files named ``example_*`` under ``data/`` are shipped inputs (the synthetic
-example log), not results, and are skipped.
+example log), not results, and are skipped. JSON keys that record wall-clock
+time (``runtime_s``, ``run_seconds``, ``*_seconds``, ``elapsed*``) are
+measurements of the machine, not results, and are not compared.
 """
 from __future__ import annotations
 
@@ -35,6 +37,7 @@ __all__ = ["compare_trees", "CheckReport", "RTOL", "ATOL", "TEXT_RTOL"]
 
 RTOL, ATOL, TEXT_RTOL = 1e-6, 1e-9, 1e-3
 IGNORE = ("data/example_*", "data/.*", "figures/.*")
+_TIMING_KEY = re.compile(r"(^|_)(runtime|seconds|elapsed|wall)(_|$)|_s$")
 _NUM = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")
 
 
@@ -94,7 +97,8 @@ def _compare_json(x, y, rtol: float, atol: float, where: str = "$") -> list[str]
     if isinstance(x, dict) and isinstance(y, dict):
         if set(x) != set(y):
             return [f"{where}: keys differ: {sorted(set(x) ^ set(y))}"]
-        return [p for k in x for p in _compare_json(x[k], y[k], rtol, atol, f"{where}.{k}")]
+        return [p for k in x if not _TIMING_KEY.search(str(k))
+                for p in _compare_json(x[k], y[k], rtol, atol, f"{where}.{k}")]
     if isinstance(x, list) and isinstance(y, list):
         if len(x) != len(y):
             return [f"{where}: lengths differ ({len(x)} vs {len(y)})"]

@@ -45,3 +45,10 @@ def test_missing_and_extra_files_fail(tmp_path):
     problems = compare_trees(a, b).problems
     assert any("f.png: committed but not regenerated" in p for p in problems)
     assert any("new.pdf: regenerated but not committed" in p for p in problems)
+
+
+def test_wall_clock_keys_are_not_results(tmp_path):
+    a, b = _tree(tmp_path / "a"), _tree(tmp_path / "b")
+    for root, t in ((a, 1.5), (b, 9.0)):
+        (root / "data" / "h.json").write_text(json.dumps({"ratio": 1.0, "n": 3, "runtime_s": t, "run_seconds": t}))
+    assert compare_trees(a, b).ok

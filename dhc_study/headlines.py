@@ -1,0 +1,140 @@
+"""Headline numbers: the few results the README quotes, rendered from the notebooks' JSON files.
+
+Each notebook writes ``data/<stem>_headlines.json``. ``python -m dhc_study.headlines ROOT``
+renders them into ``ROOT/data/headlines.md`` and, when ``ROOT`` holds a README with the
+markers ``<!-- headlines:begin -->`` / ``<!-- headlines:end -->``, replaces the text between
+them, so the README always quotes the committed numbers (never hand-copied ones).
+"""
+from __future__ import annotations
+
+import json
+import re
+import sys
+from pathlib import Path
+
+from .io import write_text
+
+__all__ = ["render", "update"]
+
+BEGIN, END = "<!-- headlines:begin -->", "<!-- headlines:end -->"
+
+
+def _load(root: Path, stem: str):
+    p = root / "data" / f"{stem}_headlines.json"
+    return json.loads(p.read_text()) if p.exists() else None
+
+
+def _g(d, *keys, default=float("nan")):
+    for k in keys:
+        if not isinstance(d, dict) or k not in d:
+            return default
+        d = d[k]
+    return d
+
+
+def _pct(x) -> str:
+    return f"{100 * x:.2f} %" if isinstance(x, (int, float)) else "n/a"
+
+
+def _toy(h, root: Path) -> list[str]:
+    fh = h["frac_holds_worst_sigma"]
+    g = h["growth_rates"]
+    pm = h.get("paper_M", {})
+    return [
+        f"**Toy DMDc bounds** ({h['n_trials']} trials per σ, M = {h['n_snapshots']}, spectral norm). "
+        f"Worst-σ fraction of trials in which each bound holds: loose/oracle {_pct(fh['loose_oracle'])}, "
+        f"loose/plug-in {_pct(fh['loose_plugin'])}, tight/oracle {_pct(fh['tight_oracle'])}, "
+        f"tight/plug-in {_pct(fh['tight_plugin'])}. "
+        f"\"The loose bound expands faster\": plug-in reading "
+        f"{'true' if h['loose_grows_faster_plugin'] else 'false'} (slope {g['loose_plugin']['slope_per_sigma']:.1f} "
+        f"vs {g['tight_plugin']['slope_per_sigma']:.1f} per unit σ), oracle reading "
+        f"{'true' if h['loose_grows_faster_oracle'] else 'false'} ({g['loose_oracle']['slope_per_sigma']:.1f} vs "
+        f"{g['tight_oracle']['slope_per_sigma']:.1f}). "
+        f"At the paper's M = n + m + 1 = 4 the mean error is {_g(pm, 'mean_rel_error'):.2f} "
+        f"against {h.get('mean_rel_error_at_sigma_max', float('nan')):.2f} at M = {h['n_snapshots']} "
+        f"(σ = {h.get('sigma_max', 1.0):g})."
+        if pm else "",
+    ]
+
+
+def _same_unstable_trials(root: Path, case: str, a: str, b: str) -> str:
+    """'the same trials as the MPC's' only if the per-trial CSV says so."""
+    import pandas as pd
+
+    p = root / "data" / "planar_trials.csv"
+    if not p.exists():
+        return ""
+    d = pd.read_csv(p, usecols=["case", "trial", "controller", "stable"])
+    d = d[(d["case"] == case) & (~d["stable"].astype(bool))]
+    sa, sb = set(d.loc[d["controller"] == a, "trial"]), set(d.loc[d["controller"] == b, "trial"])
+    return f" (the same trials as the {b}'s)" if sa == sb else f" ({len(sa - sb)} trials unstable only with {a})"
+
+
+def _planar(h, root: Path) -> list[str]:
+    out = []
+    for case in h.get("cases", {}):
+        c = h.get(case, {})
+        dhc, paper = c.get("DHC", {}), c.get("DHC-paper", {})
+        sfc = c.get("SFC", {})
+        out.append(
+            f"**Planar quadrotor, {case}** (σ = {h['cases'][case]}, {h['n_trials']} trials): the recommended DHC "
+            f"cuts the median z steady-state error to {_g(dhc, 'median_ratio_sse_z_vs_MPC'):.1e} × the MPC's "
+            f"({_g(dhc, 'median_sse_z'):.1e} m), active in {_pct(_g(dhc, 'dhc_active'))} of trials; "
+            f"the paper's Algorithm 1 as written is active in {_pct(_g(paper, 'dhc_active', default=0.0))} "
+            f"(it never leaves initialisation). Unstable trials: SFC {_pct(_g(sfc, 'fraction_unstable'))}, "
+            f"DHC {_pct(_g(dhc, 'fraction_unstable'))}{_same_unstable_trials(root, case, 'DHC', 'MPC')}.")
+    return out
+
+
+def _ground(h, root: Path) -> list[str]:
+    m = h.get("mean_dev_obstacle_m", {})
+    low = h.get("mean_dev_obstacle_low_clearance_m", {})
+    imp = h.get("dhc_paired_fraction_improved", {})
+    rho = h.get("dhc_ratio_speed_spearman", {})
+    mm = {k: 1000 * v for k, v in m.items()}
+    return [
+        f"**Ground effect** ({h.get('n_flights', '?')} simulated flights, k_ge = {h.get('k_ge')}, DHC at "
+        f"{h.get('dhc_rate_hz'):g} Hz): mean height deviation over the obstacle, PID {mm.get('pid', float('nan')):.1f} → "
+        f"{mm.get('pid+dhc', float('nan')):.1f} mm with DHC, geometric {mm.get('geometric', float('nan')):.1f} → "
+        f"{mm.get('geometric+dhc', float('nan')):.1f} mm (paired trials improved: PID {_pct(imp.get('pid'))}, "
+        f"geometric {_pct(imp.get('geometric'))}). At d = r: PID {1000 * low.get('pid', float('nan')):.1f} → "
+        f"{1000 * low.get('pid+dhc', float('nan')):.1f} mm. The DHC gain falls with speed (Spearman ρ of the "
+        f"improvement ratio against speed at d = r: PID {_g(rho, 'pid', 'd=1r'):.2f}, geometric "
+        f"{_g(rho, 'geometric', 'd=1r'):.2f}), against the paper's claim that it grows.",
+    ]
+
+
+def render(root) -> str:
+    """The headline block (Markdown) from ``root/data/*_headlines.json``."""
+    root = Path(root)
+    lines = []
+    for stem, fn in (("01_toy_dmdc_bounds", _toy), ("02_planar_quadrotor", _planar),
+                     ("03_ground_effect_replay", _ground)):
+        h = _load(root, stem)
+        if h is None:
+            lines.append(f"- *{stem}: not run yet.*")
+            continue
+        lines.extend(f"- {s}" for s in fn(h, root) if s)
+    return "\n".join(lines) + "\n"
+
+
+def update(root) -> Path:
+    """Write ``root/data/headlines.md`` and refresh the README block if the README has the markers."""
+    root = Path(root)
+    text = render(root)
+    out = write_text(root / "data" / "headlines.md", text)
+    readme = root / "README.md"
+    if readme.exists():
+        src = readme.read_text()
+        pattern = re.compile(re.escape(BEGIN) + r".*?" + re.escape(END), re.S)
+        if pattern.search(src):
+            new = pattern.sub(lambda _: f"{BEGIN}\n{text}{END}", src)
+            if new != src:
+                write_text(readme, new)
+    return out
+
+
+if __name__ == "__main__":  # pragma: no cover - exercised through make
+    if len(sys.argv) != 2:
+        sys.exit("usage: python -m dhc_study.headlines ROOT")
+    print(f"headlines: wrote {update(sys.argv[1])}")

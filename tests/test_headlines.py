@@ -1,0 +1,27 @@
+"""The README quotes the committed headline numbers, rendered from data/*_headlines.json."""
+import json
+import re
+from pathlib import Path
+
+from dhc_study.headlines import BEGIN, END, render, update
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_readme_block_is_the_rendering_of_the_committed_numbers():
+    readme = (ROOT / "README.md").read_text()
+    block = re.search(re.escape(BEGIN) + r"\n(.*?)" + re.escape(END), readme, re.S)
+    assert block, "README.md must hold the headline markers"
+    assert block.group(1) == render(ROOT), "README headlines are stale: run `make all`"
+
+
+def test_render_uses_the_json_values(tmp_path):
+    (tmp_path / "data").mkdir()
+    toy = json.loads((ROOT / "data" / "01_toy_dmdc_bounds_headlines.json").read_text())
+    toy["frac_holds_worst_sigma"]["loose_oracle"] = 0.123456
+    (tmp_path / "data" / "01_toy_dmdc_bounds_headlines.json").write_text(json.dumps(toy))
+    (tmp_path / "README.md").write_text(f"intro\n{BEGIN}\nold\n{END}\nrest\n")
+    update(tmp_path)
+    text = (tmp_path / "README.md").read_text()
+    assert "loose/oracle 12.35 %" in text and "\nold\n" not in text and text.endswith(f"{END}\nrest\n")
+    assert "02_planar_quadrotor: not run yet" in (tmp_path / "data" / "headlines.md").read_text()
