@@ -159,6 +159,7 @@ def compare_trees(reference, regenerated, rtol: float = RTOL, atol: float = ATOL
 
 
 def main(argv: list[str]) -> int:
+    """Command line: compare two trees, print the mismatches, return 0 when they match."""
     if len(argv) != 2:
         print("usage: python -m dhc_study.check REFERENCE_ROOT REGENERATED_ROOT", file=sys.stderr)
         return 2

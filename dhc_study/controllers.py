@@ -53,6 +53,7 @@ class SFC:
         self.m_ff = M_NOM
 
     def step(self, x, r):
+        """Input deviation ``u = -K (x - r)`` for states ``x`` (6,) or (N, 6) and set points ``r`` alike."""
         return -(np.asarray(x) - r) @ self.K.T
 
 
@@ -419,6 +420,10 @@ class MRAC:
         self.m_ff = self.m_hat.copy()
 
     def step(self, x, r):
+        """Adapt the estimates from the reference-model error, then return the adapted MPC's input.
+
+        ``x`` (N, 6) measured states, ``r`` (6,) or (N, 6) set points.
+        """
         x = np.asarray(x, float)
         if self.xm is None:
             # Reference model starts where the trials start (all trials share one initial state).
@@ -460,6 +465,10 @@ class DHCMPC:
         self.r_hat = None
 
     def step(self, x, r):
+        """Refine the (y, z) set point with DHC from the measured state, then return the MPC's input.
+
+        ``x`` (N, 6) measured states, ``r`` (6,) or (N, 6) desired set points.
+        """
         x = np.asarray(x, float)
         r = np.broadcast_to(np.asarray(r, float), x.shape)
         self.r_hat = self.dhc.step(r[:, :2], x)
