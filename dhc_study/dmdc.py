@@ -240,24 +240,25 @@ def _jacobi_singular_values(R: np.ndarray, max_sweeps: int = 30) -> np.ndarray:
     return sv[::-1]
 
 
+def _single_fit(X, U, Y, n, m, k, rtol):
+    """One unbatched fit (e.g. a refit once per control step): one LAPACK gelsd call gives the
+    solution, the residual and the singular values of Omega together."""
+    q = n + m
+    OmT = np.vstack([X, U]).T
+    Z, res, _, s = np.linalg.lstsq(OmT, Y.T, rcond=rtol)
+    rk = int(np.count_nonzero(s > rtol * s[0]))
+    # gelsd returns the squared residual per column only for a full-rank, over-determined problem.
+    resid = float(np.sqrt(res.sum())) if (rk == q and k > q and res.size) else float(np.linalg.norm(Y.T - OmT @ Z))
+    G = Z.T
+    return DMDcFit(A=G[:, :n], B=G[:, n:], rank=np.array(rk), cond=np.array(s[0] / s[-1] if rk == q else np.inf),
+                   residual=np.array(resid), singular_values=s, rtol=rtol)
+
+
 def _small_batch_fit(Xb, Ub, Yb, batch, n, m, k, rtol):
     """A few fits (e.g. one refit per control step): LAPACK QR per fit beats the vectorised loop,
     whose cost is a fixed number of numpy calls regardless of the batch size."""
     q = n + m
     N = int(np.prod(batch, dtype=int))
-    if N == 1:
-        # One refit (e.g. once per control step): a single LAPACK gelsd call gives the solution and
-        # the singular values of Omega together.
-        OmT = np.concatenate([Xb.reshape(n, k), Ub.reshape(m, k)], axis=0).T
-        YT = Yb.reshape(n, k).T
-        Z, _, _, s = np.linalg.lstsq(OmT, YT, rcond=rtol)
-        rk = int(np.sum(s > rtol * s[0]))
-        G = Z.T
-        resid = float(np.linalg.norm(YT - OmT @ Z))
-        cond = s[0] / s[-1] if rk == q else np.inf
-        G = G.reshape(batch + (n, q))
-        return DMDcFit(A=G[..., :n], B=G[..., n:], rank=np.full(batch, rk), cond=np.full(batch, cond),
-                       residual=np.full(batch, resid), singular_values=s.reshape(batch + (q,)), rtol=rtol)
     OmT = np.concatenate([Xb.reshape(N, n, k), Ub.reshape(N, m, k)], axis=-2).swapaxes(-1, -2)  # (N, k, q)
     YT = Yb.reshape(N, n, k).swapaxes(-1, -2)
     Q, R = np.linalg.qr(OmT)
@@ -329,6 +330,8 @@ def dmdc(X, U, Y, rank: int | None = None, rtol: float | None = None) -> DMDcFit
             f"too few snapshots: DMDc with n={n} states and m={m} inputs needs k >= {need} columns "
             f"(n_snapshots - 1 >= {need}); got k={k}")
     rtol = _default_rtol(k, q) if rtol is None else check_probability("rtol", rtol)
+    if not batch and rank is None:
+        return _single_fit(X, U, Y, n, m, k, rtol)
 
     Xb = np.broadcast_to(X, batch + (n, k))
     Ub = np.broadcast_to(U, batch + (m, k))
