@@ -431,8 +431,6 @@ class OnlineDMDc:
             self.G = self._M[: self.n]
             self.P = self._M[self.n:]
             self._w = np.empty(q)
-            self._v = np.empty(self.n + q)
-            self._yz = np.zeros(self.n + q)
             self._c = np.empty(self.n + q)
         else:
             self.G = np.zeros(shape + (self.n, q))
@@ -486,20 +484,20 @@ class OnlineDMDc:
         lam = self.forgetting
         n = self.n
         if not self.batch_shape:
-            # Hot path (one estimator, no allocation): with M = [G; P] and v = M w = [G w; P w],
+            # Hot path (one estimator, no allocation): with M = [G; P],
             #   G += (y - G w) (P w)^T / d,  P -= (P w)(P w)^T / d,  d = lambda + w^T P w,
-            # i.e. M += c (P w)^T / d with c = [y; 0] - v.
-            # BLAS wrappers are called with positional arguments: f2py keyword parsing costs
-            # about a microsecond per call, a sizeable part of a ~7 us step.
-            w, v, yz, c, M = self._w, self._v, self._yz, self._c, self._M
+            # i.e. M += c (P w)^T / d with c = [y; 0] - M w = [y - G w; -P w]: one gemv (into c,
+            # preloaded with [y; 0]) and one ger. BLAS wrappers are called with positional
+            # arguments: f2py keyword parsing costs about a microsecond per call.
+            w, c, M = self._w, self._c, self._M
             w[:n] = x
             w[n:] = u
-            _dgemv(1.0, M, w, 0.0, v, 0, 1, 0, 1, 0, 1)  # v = M w (overwrite_y=1)
-            Pw = v[n:]
-            denom = lam + _ddot(w, Pw)
-            yz[:n] = y
-            np.subtract(yz, v, out=c)
-            _dger(1.0 / denom, c, Pw, 1, 1, M, 0, 0, 1)  # M += c Pw^T / denom, in place
+            c[:n] = y
+            c[n:] = 0.0
+            _dgemv(-1.0, M, w, 1.0, c, 0, 1, 0, 1, 0, 1)  # c = [y; 0] - M w (overwrite_y=1)
+            minus_Pw = c[n:]
+            denom = lam - _ddot(w, minus_Pw)
+            _dger(-1.0 / denom, c, minus_Pw, 1, 1, M, 0, 0, 1)  # M += c (P w)^T / denom, in place
             if lam != 1.0:
                 self.P /= lam
         else:
