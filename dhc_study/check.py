@@ -6,7 +6,8 @@
 * every committed file must have been regenerated, and every regenerated file
   must be committed (so the committed results are complete);
 * CSV and JSON files: same columns / keys and shapes, text fields equal, every
-  number equal within ``rtol = 1e-6`` and ``atol = 1e-9`` (NaN equals NaN).
+  number equal within ``rtol = 1e-6`` (``atol = 1e-15`` only, so that tiny
+  quantities such as DHC's 1e-11 m steady-state errors are still compared; NaN equals NaN).
   The same seeds give the same numbers, so on one machine the files are
   identical; the tolerance only absorbs last-digit differences between BLAS
   builds;
@@ -35,7 +36,7 @@ import pandas as pd
 
 __all__ = ["compare_trees", "CheckReport", "RTOL", "ATOL", "TEXT_RTOL"]
 
-RTOL, ATOL, TEXT_RTOL = 1e-6, 1e-9, 1e-3
+RTOL, ATOL, TEXT_RTOL = 1e-6, 1e-15, 1e-3
 IGNORE = ("data/example_*", "data/.*", "figures/.*")
 _TIMING_KEY = re.compile(r"(^|_)(runtime|seconds|elapsed|wall)(_|$)|_s$")
 _NUM = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")

@@ -80,7 +80,7 @@ class GroundConfig:
     dhc_variant : {"DHC", "paper", "paper-pinv", "inverse"}, default "DHC"
         A named variant of :data:`dhc_study.dhc.VARIANTS` ("DHC" = the study's recommended one,
         "paper" = Algorithm 1 read literally).
-    dhc_options : dict, default {}
+    dhc_options : dict, default {"max_correction": 0.03}
         Passed to ``DHC(...)``.
     mocap_noise : float, default 0.5e-3
         m, standard deviation of mocap position noise per axis.
@@ -122,7 +122,7 @@ class GroundConfig:
     setpoint_rate: float = 100.0
     dhc_rate: float = 20.0
     dhc_variant: str = "DHC"
-    dhc_options: dict = field(default_factory=dict)
+    dhc_options: dict = field(default_factory=lambda: {"max_correction": 0.03})
     mocap_noise: float = 0.5e-3
     mocap_latency: float = 0.010
     mocap_rate: float = 100.0
@@ -152,6 +152,11 @@ class GroundConfig:
         check_choice("dhc_variant", self.dhc_variant, tuple(VARIANTS))
         if not isinstance(self.dhc_options, dict):
             raise ValueError(f"dhc_options must be a dict of DHC keyword arguments; got {self.dhc_options!r}")
+        from .dhc import DHC
+        try:  # build one DHC now, so a bad option fails here and not inside a worker process
+            DHC(1, 1, variant=self.dhc_variant, **self.dhc_options)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"dhc_options: {exc}") from None
         if self.k_ge_spread >= 1:
             raise ValueError(f"k_ge_spread must be in [0, 1); got {self.k_ge_spread}")
         if self.mass_spread >= self.mass:
@@ -169,6 +174,15 @@ class GroundConfig:
             raise ValueError(f"mocap_latency must be a whole number of time steps ({self.dt} s); got {self.mocap_latency}")
         if self.obstacle_x_start is not None and not np.isfinite(self.obstacle_x_start):
             raise ValueError(f"obstacle_x_start must be a finite number or None; got {self.obstacle_x_start}")
+        x0 = self.obstacle.x_start
+        if x0 < 0 or x0 + self.obstacle_length > self.line_length:
+            raise ValueError(f"obstacle_x_start, obstacle_length: the obstacle [{x0:g}, {x0 + self.obstacle_length:g}] m "
+                             f"must lie on the line [0, {self.line_length:g}] m")
+        if self.mocap_latency > 0.1:
+            raise ValueError(f"mocap_latency must be in [0, 0.1] s; got {self.mocap_latency}")
+        if self.motor_tau < 2 * self.dt:
+            raise ValueError(f"motor_tau must be at least two integration steps (>= {2 * self.dt:g} s); "
+                             f"got {self.motor_tau}")
 
     @property
     def obstacle(self) -> Obstacle:
@@ -207,6 +221,9 @@ def validate_study(clearances_r, speeds, n_trials, controllers, seed, config: Gr
 
     clearances = _list("clearances_r", clearances_r)
     speeds = _list("speeds", speeds)
+    for name, values in (("clearances_r", clearances), ("speeds", speeds)):
+        if len(set(values)) != len(values):
+            raise ValueError(f"{name} must not repeat a value; got {values}")
     n_trials = check_int("n_trials", n_trials, minimum=1)
     if isinstance(controllers, str):
         controllers = [controllers]
@@ -215,6 +232,8 @@ def validate_study(clearances_r, speeds, n_trials, controllers, seed, config: Gr
         raise ValueError(f"controllers must be a non-empty list drawn from {list(CONTROLLERS)}")
     for c in controllers:
         check_choice("controllers", c, CONTROLLERS)
+    if len(set(controllers)) != len(controllers):
+        raise ValueError(f"controllers must not repeat a name; got {controllers}")
     seed = check_int("seed", seed, minimum=0)
     config = config or GroundConfig()
     for s in speeds:
@@ -360,7 +379,10 @@ def fly(controller, speed, height, seeds, config: GroundConfig = GroundConfig(),
         s = cf.state
         active = (t < duration) & ~crashed
         if i % div_mocap == 0:
-            true_delayed = hist[i % (lat + 1)] if i >= lat else hist[0]
+            # hist[j % (lat + 1)] holds the true position at time j*dt (written at the end of step
+            # j - 1), so the slot about to be overwritten, (i + 1) % (lat + 1), is the oldest one:
+            # the position at (i - lat)*dt (the initial position while i < lat).
+            true_delayed = hist[(i + 1) % (lat + 1)]
             meas = true_delayed + noise[:, i // div_mocap]
             kf.update(meas)
             t_meas = t

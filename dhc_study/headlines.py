@@ -50,11 +50,24 @@ def _toy(h, root: Path) -> list[str]:
         f"vs {g['tight_plugin']['slope_per_sigma']:.1f} per unit σ), oracle reading "
         f"{'true' if h['loose_grows_faster_oracle'] else 'false'} ({g['loose_oracle']['slope_per_sigma']:.1f} vs "
         f"{g['tight_oracle']['slope_per_sigma']:.1f}). "
-        f"At the paper's M = n + m + 1 = 4 the mean error is {_g(pm, 'mean_rel_error'):.2f} "
-        f"against {h.get('mean_rel_error_at_sigma_max', float('nan')):.2f} at M = {h['n_snapshots']} "
-        f"(σ = {h.get('sigma_max', 1.0):g})."
-        if pm else "",
+        + _toy_sweep(root, h, pm),
     ]
+
+
+def _toy_sweep(root: Path, h, pm) -> str:
+    """The paper's M against the default M, both from the snapshot sweep (same σ, same trials)."""
+    import pandas as pd
+
+    p = root / "data" / "toy_snapshots.csv"
+    if not pm or not p.exists():
+        return ""
+    sweep = pd.read_csv(p)
+    row = sweep[sweep["n_snapshots"] == h["n_snapshots"]]
+    if row.empty:
+        return ""
+    return (f"In the trajectory-length sweep (σ = {_g(pm, 'sigma'):g}) the paper's M = n + m + 1 = "
+            f"{int(_g(pm, 'n_snapshots'))} gives a mean error of {_g(pm, 'mean_rel_error'):.2f}, against "
+            f"{float(row['mean_rel_error'].iloc[0]):.2f} at M = {h['n_snapshots']}.")
 
 
 def _same_unstable_trials(root: Path, case: str, a: str, b: str) -> str:
@@ -92,6 +105,8 @@ def _ground(h, root: Path) -> list[str]:
     imp = h.get("dhc_paired_fraction_improved", {})
     rho = h.get("dhc_ratio_speed_spearman", {})
     mm = {k: 1000 * v for k, v in m.items()}
+    rise = h.get("rise_obstacle_m", {}).get("d=1r", {})
+    rr = {k: 1000 * v for k, v in rise.items()}
     return [
         f"**Ground effect** ({h.get('n_flights', '?')} simulated flights, k_ge = {h.get('k_ge')}, DHC at "
         f"{h.get('dhc_rate_hz'):g} Hz): mean height deviation over the obstacle, PID {mm.get('pid', float('nan')):.1f} → "
@@ -100,7 +115,10 @@ def _ground(h, root: Path) -> list[str]:
         f"geometric {_pct(imp.get('geometric'))}). At d = r: PID {1000 * low.get('pid', float('nan')):.1f} → "
         f"{1000 * low.get('pid+dhc', float('nan')):.1f} mm. The DHC gain falls with speed (Spearman ρ of the "
         f"improvement ratio against speed at d = r: PID {_g(rho, 'pid', 'd=1r'):.2f}, geometric "
-        f"{_g(rho, 'geometric', 'd=1r'):.2f}), against the paper's claim that it grows.",
+        f"{_g(rho, 'geometric', 'd=1r'):.2f}), against the paper's claim that it grows. Much of the geometric "
+        f"controller's gain is a removed steady offset: the rise over the obstacle itself (height over it minus "
+        f"height just before it, d = r) is PID {rr.get('pid', float('nan')):.1f} → {rr.get('pid+dhc', float('nan')):.1f} mm, "
+        f"geometric {rr.get('geometric', float('nan')):.1f} → {rr.get('geometric+dhc', float('nan')):.1f} mm.",
     ]
 
 

@@ -52,3 +52,9 @@ def test_wall_clock_keys_are_not_results(tmp_path):
     for root, t in ((a, 1.5), (b, 9.0)):
         (root / "data" / "h.json").write_text(json.dumps({"ratio": 1.0, "n": 3, "runtime_s": t, "run_seconds": t}))
     assert compare_trees(a, b).ok
+
+
+def test_tiny_quantities_are_still_compared(tmp_path):
+    """DHC's steady-state errors are ~1e-11 m: an 18x change there must not pass as 'within atol'."""
+    a, b = _tree(tmp_path / "a", value=5.3e-11), _tree(tmp_path / "b", value=9e-10)
+    assert not compare_trees(a, b).ok

@@ -106,9 +106,31 @@ def test_seeds_are_shared_across_structures_and_deterministic():
     (dict(mocap_noise=-1e-3), "mocap_noise"), (dict(k_ge="big"), "k_ge"), (dict(log_path="/nope.csv"), "log_path"),
     (dict(obstacle_length=0.0), "obstacle_length"), (dict(pid_velocity_ff="yes"), "pid_velocity_ff"),
     (dict(bogus=1), "bogus"), (dict(n_procs=0), "n_procs"),
+    (dict(dhc_options={"max_corection": 0.03}), "dhc_options"), (dict(dhc_options={"forgetting": 2.0}), "dhc_options"),
+    (dict(obstacle_x_start=10.0), "obstacle_x_start"), (dict(clearances_r=[1, 1]), "clearances_r"),
+    (dict(controllers=["pid", "pid"]), "controllers"), (dict(mocap_latency=0.5), "mocap_latency"),
+    (dict(motor_tau=1e-4), "motor_tau"),
 ])
 def test_bad_input_names_the_parameter(kw, name):
     args = dict(clearances_r=[1], speeds=[1.0], n_trials=1, controllers=["pid"], seed=0)
     args.update(kw)
     with pytest.raises(ValueError, match=name):
         ground.setup_study(**args)
+
+
+def test_mocap_latency_delays_the_measurement():
+    """With no noise, the measured position is the true position ``mocap_latency`` earlier."""
+    h = ground.OBSTACLE_HEIGHT + 2 * ground.ROTOR_RADIUS
+    out = {}
+    for lat in (0.0, 0.02):
+        cfg = ground.GroundConfig(mocap_latency=lat, t_settle=0.3, t_tail=0.0, **QUIET)
+        out[lat] = ground.fly("pid", [1.0], [h], [3], cfg, dhc=[False])
+    r0, r2 = out[0.0], out[0.02]
+    ok = np.isfinite(r0["x"][0]) & np.isfinite(r0["x_true"][0])
+    np.testing.assert_allclose(r0["x"][0][ok], r0["x_true"][0][ok], atol=1e-12)
+    # Setpoint (record) rate 100 Hz, so 20 ms is two records: x_meas[k] = x_true[k - 2].
+    meas, true = r2["x"][0], r2["x_true"][0]
+    ok = np.isfinite(meas[2:]) & np.isfinite(true[:-2])
+    assert ok.sum() > 50
+    np.testing.assert_allclose(meas[2:][ok], true[:-2][ok], atol=1e-12)
+    assert np.max(np.abs(meas[2:][ok] - true[2:][ok])) > 5e-3  # moving at up to 1 m/s: a visible lag
