@@ -156,6 +156,9 @@ def validate_config(cases=None, n_trials=1000, seed=0, dt=0.05, horizon=10, cont
     ss_window_s = check_positive("ss_window_s", ss_window_s)
     if t_final < 2 * ss_window_s:
         raise ValueError(f"t_final must be >= 2 * ss_window_s = {2 * ss_window_s}; got {t_final}")
+    steps = t_final / dt
+    if abs(steps - round(steps)) > 1e-9 * max(1.0, steps) or round(steps) < 10:
+        raise ValueError(f"dt must divide t_final = {t_final} s into a whole number (>= 10) of steps; got dt = {dt}")
     MPC(dt, horizon, control_horizon, Q, R, pitch_bound)      # validates Q, R, pitch_bound
     pitch_bound = check_positive("pitch_bound", pitch_bound)
     nonphysical = check_choice("nonphysical", nonphysical, ("redraw", "clip"))

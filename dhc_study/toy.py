@@ -94,6 +94,9 @@ def validate_toy_params(A, B, x0, sigmas, n_trials, n_snapshots, input_kind="gau
     if x0.shape != (n,):
         raise ValueError(f"x0 must have n = {n} entries (like A); got {x0.shape[0]}")
     sig = check_sigmas("sigmas", sigmas)
+    if np.any(np.diff(sig) <= 0):
+        # The table, the growth rates and the figure read the noise levels as an increasing axis.
+        raise ValueError(f"sigmas must be strictly increasing; got {sig.tolist()}")
     n_trials = check_int("n_trials", n_trials, minimum=1)
     need = n + m + 1
     n_snapshots = check_int("n_snapshots", n_snapshots, minimum=need)

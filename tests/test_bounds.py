@@ -142,3 +142,10 @@ def test_validate_toy_params_bad_input(kw, match):
     base = dict(A=toy.PAPER_A, B=toy.PAPER_B, x0=toy.PAPER_X0, sigmas=[0.1], n_trials=10, n_snapshots=8)
     with pytest.raises(ValueError, match=match):
         toy.validate_toy_params(**{**base, **kw})
+
+
+def test_sigmas_must_increase():
+    from dhc_study import toy
+
+    with pytest.raises(ValueError, match="sigmas"):
+        toy.validate_toy_params(toy.PAPER_A, toy.PAPER_B, toy.PAPER_X0, [0.5, 0.1], 10, 8)

@@ -59,8 +59,8 @@ def test_each_controller_rises_over_the_obstacle(controller, p_gain):
     predicted = dF / p_gain
     over = (x > obs.x_start) & (x < obs.x_end)
     rise = np.nanmax((with_ge["z"][0] - no_ge["z"][0])[over])
-    assert rise > 0.1 * predicted          # it rises, by a sizeable fraction of the P-only estimate
-    assert rise < 1.5 * predicted          # and not more than the quasi-static P-only bound allows
+    assert rise > 0.15 * predicted         # it rises, by a sizeable fraction of the P-only estimate
+    assert rise < 1.0 * predicted          # and no more than the quasi-static P-only bound (integrators only shrink it)
     assert not with_ge["crashed"][0]
 
 
@@ -73,7 +73,7 @@ def test_dhc_does_not_destabilise_a_nominal_flight(controller):
     rms_dhc, rms_base = m[2]
     assert np.isfinite(rms_dhc) and rms_dhc < 0.03                  # RMS height error on the line < 3 cm
     assert np.nanmax(np.abs(res["z"][0] - h)) < 0.06                # never strays far (bounded)
-    assert rms_dhc < 2.0 * rms_base + 0.005
+    assert rms_dhc < 1.2 * rms_base + 0.001                         # and does not make the nominal flight worse
 
 
 def test_metrics_on_a_known_trace():

@@ -52,3 +52,9 @@ def test_trial_parameters_depend_only_on_seed_case_and_index():
     np.testing.assert_array_equal(m3, m10[:3]); np.testing.assert_array_equal(I3, I10[:3])
     m_other, _, _ = case_parameters("c1", 0.6, 3, seed=5)
     assert not np.array_equal(m3, m_other)
+
+
+@pytest.mark.parametrize("dt", [0.3, 5.0])
+def test_dt_must_divide_t_final(dt):
+    with pytest.raises(ValueError, match="dt"):
+        validate_config(dt=dt, t_final=10.0)
