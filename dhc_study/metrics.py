@@ -69,7 +69,9 @@ def trial_metrics(t, X, U, target, m_ff=None, ss_window: int = 20, threshold: fl
     Returns
     -------
     dict of ndarray, shape (N,)
-        ``stable, settling_time, effort, sse_y, sse_z, overshoot``.
+        ``stable, diverged, settling_time, effort, sse_y, sse_z, overshoot``. ``stable`` is False for a
+        trial that diverged *or* did not settle into the band by the end; ``diverged`` marks the first
+        (non-finite, or beyond ``bound``).
     """
     X = np.asarray(X, float)
     U = np.asarray(U, float)
@@ -93,7 +95,9 @@ def trial_metrics(t, X, U, target, m_ff=None, ss_window: int = 20, threshold: fl
         os = np.maximum(0.0, xmax - xs) / np.abs(xs)
         overshoot = os.max(axis=1)
     nan = np.full(N, np.nan)
-    out = dict(stable=stable,
+    # "Unstable" (Table I) is diverged *or* not settled by the end; "diverged" separates the first.
+    diverged = ~(bounded & (np.abs(np.nan_to_num(X[:, -1, 2], nan=np.inf)) < bound))
+    out = dict(stable=stable, diverged=diverged,
                settling_time=np.where(stable, ts_trial, nan),
                effort=np.where(stable, effort, nan),
                sse_y=np.where(stable, sse[:, 0], nan),

@@ -35,7 +35,7 @@ BASE_CONTROLLERS = ("SFC", "MPC", "MRAC")
 DEFAULT_DHC_VARIANTS = {"DHC": {"variant": "DHC"}, "DHC-paper": {"variant": "paper"},
                         "DHC-paper-pinv": {"variant": "paper-pinv"}, "DHC-inverse": {"variant": "inverse"}}
 COLUMNS = ["case", "sigma", "trial", "seed", "controller", "m", "Ixx", "stable", "settling_time", "effort",
-           "sse_y", "sse_z", "overshoot"]
+           "sse_y", "sse_z", "overshoot", "diverged"]  # the issue's columns, then diverged (a subset of ~stable)
 TARGET = (3.0, 5.0)
 
 #: Table I of the paper (linear planar quadrotor); None = "Unstable".
@@ -295,7 +295,8 @@ def table1(trials: pd.DataFrame, level: float = 0.95) -> pd.DataFrame:
         for ctrl in order:
             d = trials[(trials["case"] == case) & (trials["controller"] == ctrl)]
             st = d[d["stable"]]
-            row = dict(case=case, controller=ctrl, n_trials=len(d), n_unstable=int((~d["stable"]).sum()))
+            row = dict(case=case, controller=ctrl, n_trials=len(d), n_unstable=int((~d["stable"]).sum()),
+                       n_diverged=int(d["diverged"].sum()) if "diverged" in d else -1)
             for met in METRICS:
                 v = st[met].to_numpy(float)
                 v = v[np.isfinite(v)]
@@ -326,13 +327,13 @@ def _paper_cell(r, met):
 
 def table1_markdown(tab: pd.DataFrame) -> str:
     """Markdown rendering: ours (median [95 % interval]) | paper, per metric."""
-    head = ("| Case | Controller | unstable | T_s (s) | paper | Σ|u| | paper | SSE y (m) | SSE z (m) | paper [y; z] "
+    head = ("| Case | Controller | unstable (diverged or unsettled) | T_s (s) | paper | Σ|u| | paper | SSE y (m) | SSE z (m) | paper [y; z] "
             "| Overshoot | paper |\n|" + "---|" * 12 + "\n")
     lines = []
     for _, r in tab.iterrows():
         py, pz = _paper_cell(r, "sse_y"), _paper_cell(r, "sse_z")
         psse = "Unstable" if py == "Unstable" else (f"[{py}; {pz}]" if py else "")
-        lines.append(f"| {r['case']} | {r['controller']} | {r['n_unstable']}/{r['n_trials']} | "
+        lines.append(f"| {r['case']} | {r['controller']} | {r['n_unstable']}/{r['n_trials']} ({r['n_diverged']} div.) | "
                      f"{_cell(r, 'settling_time')} | {_paper_cell(r, 'settling_time')} | {_cell(r, 'effort')} | "
                      f"{_paper_cell(r, 'effort')} | {_cell(r, 'sse_y')} | {_cell(r, 'sse_z')} | {psse} | "
                      f"{_cell(r, 'overshoot')} | {_paper_cell(r, 'overshoot')} |")
@@ -354,7 +355,7 @@ def table1_latex(tab: pd.DataFrame) -> str:
         py, pz = _paper_cell(r, "sse_y"), _paper_cell(r, "sse_z")
         sse = f"[{tex(_cell(r, 'sse_y'))}; {tex(_cell(r, 'sse_z'))}]" + (
             " (Unstable)" if py == "Unstable" else (f" ([{py}; {pz}])" if py else ""))
-        out.append(f"{r['case']} & {r['controller']} & {r['n_unstable']}/{r['n_trials']} & {both('settling_time')} & "
+        out.append(f"{r['case']} & {r['controller']} & {r['n_unstable']}/{r['n_trials']} ({r['n_diverged']} div.) & {both('settling_time')} & "
                    f"{both('effort')} & {sse} & {both('overshoot')}\\\\ \\hline")
     out.append("\\end{tabular}")
     return "\n".join(out) + "\n"

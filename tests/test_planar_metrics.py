@@ -48,3 +48,14 @@ def test_diverged_trial_is_flagged_with_nan_metrics():
     assert met["stable"].tolist() == [True, False, False]
     for k in ("settling_time", "effort", "sse_y", "sse_z", "overshoot"):
         assert np.isfinite(met[k][0]) and np.isnan(met[k][1]) and np.isnan(met[k][2])
+
+
+def test_diverged_is_separated_from_not_settled():
+    T = np.arange(100) * 0.05
+    X = np.zeros((3, 100, 6))
+    X[0, :, 0] = 3 * (1 - np.exp(-T)); X[0, :, 1] = 5 * (1 - np.exp(-T))   # settles
+    X[1, :, 0] = 3 + np.sin(4 * T); X[1, :, 1] = 5                          # bounded, never settles
+    X[2, :, 0] = 3 * np.exp(2 * T); X[2, :, 1] = 5                          # diverges (> 1e3 m)
+    met = trial_metrics(T, X, np.zeros((3, 100, 2)), (3, 5), ss_window=10)
+    assert met["stable"].tolist() == [True, False, False]
+    assert met["diverged"].tolist() == [False, False, True]

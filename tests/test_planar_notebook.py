@@ -7,7 +7,7 @@ import pandas as pd
 from conftest import run_notebook
 
 COLUMNS = ["case", "sigma", "trial", "seed", "controller", "m", "Ixx", "stable", "settling_time", "effort",
-           "sse_y", "sse_z", "overshoot"]
+           "sse_y", "sse_z", "overshoot", "diverged"]
 
 
 def test_notebook_small(tmp_path):
@@ -15,6 +15,7 @@ def test_notebook_small(tmp_path):
                  t_final=6.0)
     df = pd.read_csv(tmp_path / "data" / "planar_trials.csv")
     assert list(df.columns) == COLUMNS
+    assert not (df["diverged"] & df["stable"]).any(), "a diverged trial is never stable"
     ctrls = {"SFC", "MPC", "MRAC", "DHC", "DHC-paper", "DHC-paper-pinv", "DHC-inverse"}
     assert set(df["controller"]) == ctrls
     assert len(df) == 2 * 3 * len(ctrls)
