@@ -65,3 +65,25 @@ def test_jsonable_gives_strict_json():
     obj = {"a": float("nan"), "b": [np.float64(np.inf), np.int64(3)], "c": {"d": np.bool_(True)}}
     s = json.dumps(report.jsonable(obj), allow_nan=False)
     assert json.loads(s) == {"a": None, "b": [None, 3], "c": {"d": True}}
+
+
+def test_a_resample_with_one_speed_has_no_slope_and_the_ci_ignores_rounding():
+    """A bootstrap resample whose speeds are all equal has no slope (NaN), even though the centred sum of
+    squares of three equal floats is rounding noise rather than 0 (the old ``den > 0`` test divided by it);
+    so the slope CIs move by no more than the data when the gains change in their last digits."""
+    x = np.full(3, 1.4)
+    assert (x - x.mean()).any(), "the premise: centring equal floats leaves rounding noise"
+    assert np.isnan(report._slope(x, np.array([1.0, 2.0, 3.0])))
+    assert np.isnan(report._slopes(np.array([[1.4, 1.4, 1.4], [0.8, 1.4, 1.4]]), np.array([1.0, 2.0, 3.0]))[0])
+    # One clearance, speeds (1.4, 1.4, 0.8): 8 of 27 resamples hold only 1.4 m/s.
+    base = np.array([5e-3, 6e-3, 4e-3])
+    pairs = pd.DataFrame(dict(controller="pid", clearance_r=1.0, speed=[1.4, 1.4, 0.8], trial=[0, 1, 2],
+                              base=base, dhc=base - [1.1e-3, 1.3e-3, 0.7e-3], complete=True))
+    pairs["gain"] = pairs.base - pairs.dhc
+    pairs["log_ratio"] = np.log(pairs.base / pairs.dhc)
+    nudged = pairs.assign(gain=pairs["gain"] * (1 + 1e-12), log_ratio=pairs["log_ratio"] * (1 + 1e-12))
+    a, b = _by(report.claim_tests(pairs, 400, 100)), _by(report.claim_tests(nudged, 400, 100))
+    for key in a:
+        for q in ("ci_low", "ci_high"):
+            if a[key][q] is not None:
+                assert b[key][q] == pytest.approx(a[key][q], rel=1e-9, abs=1e-9), (key, q)

@@ -87,19 +87,25 @@ def paired_gains(results: pd.DataFrame, metric: str = "ge_dev_obstacle", experim
 
 
 def _slope(x, y):
+    # Constant x is tested exactly (ptp == 0): its centred sum of squares is rounding noise, not 0, and a
+    # slope divided by it would be noise of any size (it moved a CI between two BLAS kernels).
+    if np.ptp(x) == 0:
+        return float("nan")
     xc = x - x.mean()
-    den = (xc * xc).sum()
-    return float((xc * (y - y.mean())).sum() / den) if den > 0 else float("nan")
+    return float((xc * (y - y.mean())).sum() / (xc * xc).sum())
 
 
 def _slopes(X, Y):
     """Least-squares slopes of the rows of Y on the rows of X (broadcast), NaN where X is constant."""
     X, Y = np.broadcast_arrays(X, Y)
+    # A resample whose x values are all equal has no slope. It is found exactly (ptp == 0): its centred sum
+    # of squares is rounding noise (~1e-32), not 0, and num / den would then be noise of any size.
+    varies = np.ptp(X, axis=-1) > 0
     xc = X - X.mean(axis=-1, keepdims=True)
     den = (xc * xc).sum(axis=-1)
     num = (xc * (Y - Y.mean(axis=-1, keepdims=True))).sum(axis=-1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+        return np.where(varies, num / np.where(varies, den, 1.0), np.nan)
 
 
 def _perm_within(x, strata, rng, n):
