@@ -302,3 +302,17 @@ def test_rank_deficient_clean_data_gives_no_finite_bound():
     b = dmdc_bounds(Xi, U, Xi_P, 1e-3 * rng.standard_normal((2, 6)), 1e-3 * rng.standard_normal((2, 6)),
                     G, G + 0.5)
     assert np.isinf(b.rigorous) and np.isinf(b.kappa_clean)
+
+
+def test_the_rounding_part_of_the_rigorous_bound_is_part_of_it_and_grows_with_conditioning():
+    """``rigorous_rounding`` (the realised-rounding terms) lies in [0, rigorous]; negligible on the paper's short,
+    well-conditioned trajectories, not on the long ones whose clean data span many orders of magnitude."""
+    from dhc_study.toy import study
+
+    cfg = study.ToyConfig(n_trials=50, sigmas=(0.5,), n_snapshots=(4, 16), seed=5)
+    t = study.run_trials(cfg, sigmas=[0.5])
+    assert ((t["rigorous_rounding"] >= 0) & (t["rigorous_rounding"] <= t["rigorous"])).all()
+    share = t["rigorous_rounding"] / t["rigorous"]
+    assert share[t["n_snapshots"] == 4].max() < 1e-9
+    assert share[t["n_snapshots"] == 16].max() > 1e-6
+    assert not t.loc[t["n_snapshots"] == 4, "tls_rounding_sensitive"].any(), "TLS is LS at M = n + m + 1"

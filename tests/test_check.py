@@ -59,8 +59,8 @@ def test_counts_are_exact(tmp_path):
 def test_tolerance_table_has_a_reason_for_every_row_and_a_catch_all():
     assert all(len(t.reason) > 20 for t in TOLERANCES)
     assert (TOLERANCES[-1].file, TOLERANCES[-1].key) == ("*", "*")
-    assert tolerance("data/planar_trials.csv", "sse_y").atol == 1e-7
-    assert tolerance("data/02_planar_quadrotor_headlines.json", "median_sse_z").atol == 1e-7
+    assert tolerance("data/planar_trials.csv", "sse_y").atol == 1e-6
+    assert tolerance("data/02_planar_quadrotor_headlines.json", "median_sse_z").atol == 1e-6
     assert not tolerance("data/02_planar_quadrotor_headlines.json", "runtime_s").compare
     assert tolerance("data/toy_bounds.csv", "n_snapshots").rtol == 0
 
@@ -136,3 +136,81 @@ def test_command_line_exit_codes(tmp_path, capsys):
     pd.DataFrame({"name": ["x", "y"], "v": [1.5, 2.0]}).to_csv(b / "data" / "r.csv", index=False)
     assert check.main([str(a), str(b)]) == 1
     assert "MISMATCH data/r.csv" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------- rounding-sensitive trials
+def _sensitive_tree(root, n_div=10, within=0.5, sse_marked=0.01, k=2, md_count=None, marked=True):
+    (root / "data").mkdir(parents=True)
+    (root / "figures").mkdir()
+    pd.DataFrame({"case": ["c1"] * 3, "trial": [0, 1, 2], "controller": ["A"] * 3,
+                  "sse_z": [1e-3, sse_marked, 2e-3], "diverged": [False, marked and sse_marked > 1, False],
+                  "rounding_sensitive": [False, marked, False]}).to_csv(root / "data" / "planar_trials.csv",
+                                                                         index=False)
+    pd.DataFrame({"case": ["c1", "c2"], "n_trials": [100, 100], "n_diverged": [n_div, 3],
+                  "within_tol": [within, 0.9], "sse_z_median": [sse_marked, 4e-3],
+                  "n_rounding_sensitive": [k, 0]}).to_csv(root / "figures" / "table1.csv", index=False)
+    (root / "data" / "planar_h.json").write_text(json.dumps(
+        {"c1": {"n_trials": 100, "n_rounding_sensitive": k, "fraction_diverged": n_div / 100},
+         "lines": [f"diverged in {n_div} of 100 trials"]}))
+    (root / "figures" / "table1.md").write_text(f"| c1 | {n_div if md_count is None else md_count} |\n")
+    return root
+
+
+def test_a_marked_trial_is_not_compared_value_by_value(tmp_path):
+    a = _sensitive_tree(tmp_path / "a", sse_marked=0.01)
+    b = _sensitive_tree(tmp_path / "b", sse_marked=5.0)          # the marked trial moved (and diverged)
+    rep = compare_trees(a, b)
+    assert not any("planar_trials.csv" in p for p in rep.problems), rep.problems
+    assert any("1 rounding-sensitive trials not compared" in n for n in rep.notes)
+    # ... but an unmarked trial that moves is caught.
+    c = _sensitive_tree(tmp_path / "c", sse_marked=5.0, marked=False)
+    d = _sensitive_tree(tmp_path / "d", sse_marked=0.01, marked=False)
+    assert any("planar_trials.csv" in p and "sse_z" in p for p in compare_trees(c, d).problems)
+
+
+def test_counts_and_fractions_move_within_the_marked_trials_and_not_beyond(tmp_path):
+    a = _sensitive_tree(tmp_path / "a", n_div=10, within=0.50)
+    ok = _sensitive_tree(tmp_path / "b", n_div=12, within=0.52)   # k = 2 of 100: +-2 and +-0.02
+    rep = compare_trees(a, ok)
+    assert rep.ok, rep.problems
+    assert any("sse_z_median" in n or "not compared digit by digit" in n for n in rep.notes)
+    bad = _sensitive_tree(tmp_path / "c", n_div=13, within=0.53)  # beyond k
+    probs = compare_trees(a, bad).problems
+    assert any("n_diverged" in p for p in probs) and any("within_tol" in p for p in probs)
+    assert any("fraction_diverged" in p for p in probs), probs
+    # A row that holds no marked trial is exact: c2's count may not move at all.
+    e = _sensitive_tree(tmp_path / "e")
+    t = pd.read_csv(e / "figures" / "table1.csv")
+    t.loc[1, "n_diverged"] = 4
+    t.to_csv(e / "figures" / "table1.csv", index=False)
+    assert any("n_diverged" in p for p in compare_trees(a, e).problems)
+
+
+def test_a_rendered_number_is_accepted_only_as_an_accepted_value(tmp_path):
+    a = _sensitive_tree(tmp_path / "a", n_div=10)
+    b = _sensitive_tree(tmp_path / "b", n_div=12)                 # the text says 12 as the table does
+    rep = compare_trees(a, b)
+    assert rep.ok, rep.problems
+    c = _sensitive_tree(tmp_path / "c", n_div=12, md_count=17)    # the Markdown says something else
+    assert any("figures/table1.md" in p for p in compare_trees(a, c).problems)
+
+
+def test_a_figure_of_marked_trials_is_checked_for_validity_and_size_only(tmp_path):
+    from PIL import Image
+    from PIL.PngImagePlugin import PngInfo
+
+    def fig(root, shade, k):
+        info = PngInfo()
+        if k:
+            info.add_text("rounding_sensitive", str(k))
+        Image.new("RGB", (40, 30), (shade, 20, 20)).save(root / "figures" / "s.png", pnginfo=info)
+
+    a, b = _sensitive_tree(tmp_path / "a"), _sensitive_tree(tmp_path / "b")
+    fig(a, 100, 2)
+    fig(b, 200, 2)
+    rep = compare_trees(a, b)
+    assert rep.ok, rep.problems
+    assert any("s.png" in n and "rounding-sensitive" in n for n in rep.notes)
+    fig(a, 100, 0)
+    fig(b, 200, 0)
+    assert any("s.png" in p for p in compare_trees(a, b).problems)

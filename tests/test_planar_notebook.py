@@ -20,7 +20,8 @@ def _strict_json(path):
 def test_notebook_small(tmp_path):
     run_notebook("02_planar_quadrotor", tmp_path, **SMALL)
     df = pd.read_csv(tmp_path / "data" / "planar_trials.csv")
-    assert list(df.columns) == COLUMNS
+    assert list(df.columns) == COLUMNS + ["rounding_sensitive"]
+    assert df["rounding_sensitive"].dtype == bool
     assert not (df["diverged"] & df["stable"]).any(), "a diverged trial is never stable"
     ctrls = {"SFC", "MPC", "MRAC", "DHC-ss", "DHC-paper", "DHC-paper-pinv", "DHC-inverse", *available_baselines()}
     assert set(df["controller"]) == ctrls
@@ -43,6 +44,10 @@ def test_notebook_small(tmp_path):
     assert {"sse_z_median", "sse_z_ci_lo", "sse_z_ci_hi", "sse_z_lo", "sse_z_hi", "sse_z_paper", "within_tol",
             "n_diverged", "n_unsettled", "class"} <= set(tab.columns)
     assert (tab["n_diverged"] + tab["n_unsettled"] == tab["n_unstable"]).all()
+    # Each Table I row counts the rounding-sensitive trials it aggregates (make check's slack).
+    marked = df.groupby(["case", "controller"])["rounding_sensitive"].sum()
+    assert (tab.set_index(["case", "controller"])["n_rounding_sensitive"] == marked.reindex(
+        tab.set_index(["case", "controller"]).index)).all()
     head = _strict_json(tmp_path / "data" / "02_planar_quadrotor_headlines.json")
     assert head["c1"]["DHC-paper"]["dhc_active"] == 0.0
     sc = pd.DataFrame(head["scenarios"])
@@ -50,7 +55,11 @@ def test_notebook_small(tmp_path):
             "thrust saturation"} == set(sc["scenario"])
     assert {"within_tol", "sse_median", "n_diverged", "n_unsettled"} <= set(sc.columns)
     a1 = pd.read_csv(tmp_path / "data" / "planar_algorithm1.csv")
-    assert {"started", "diverged", "rho_A_median"} <= set(a1.columns)
+    assert {"started", "diverged", "rho_A_median", "n_rounding_sensitive"} <= set(a1.columns)
+    assert ((a1["n_rounding_sensitive"] >= 0) & (a1["n_rounding_sensitive"] <= a1["n_trials"])).all()
+    sct = pd.read_csv(tmp_path / "data" / "planar_scenario_trials.csv")
+    assert sct["rounding_sensitive"].dtype == bool
+    assert all("n_rounding_sensitive" in head["c1"][c] for c in ctrls)
     assert set(pd.read_csv(tmp_path / "data" / "planar_paper_readings.csv")["reading"]) >= {"ours", "hover thrust from true m"}
     assert head["strongest"]["c1"] is not None and "paired_within" in head
     # The noise verdict's perturbation rerun: the same trials, counted per controller.

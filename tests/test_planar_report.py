@@ -49,7 +49,8 @@ def _table(errors: dict, stable: dict | None = None, case="c1"):
             rows.append(dict(case=case, sigma=0.2, trial=i, seed=0, controller=ctrl, m=0.03, Ixx=1.43e-5,
                              stable=bool(st[i]), settling_time=2.0 if st[i] else np.nan, effort=1.0 if st[i] else np.nan,
                              sse_y=0.0 if st[i] else np.nan, sse_z=v if st[i] else np.nan,
-                             overshoot=0.0 if st[i] else np.nan, diverged=not st[i], plausible=i % 2 == 0,
+                             overshoot=0.0 if st[i] else np.nan, end_error_m=v if st[i] else 1.0,
+                             diverged=not st[i], plausible=i % 2 == 0,
                              dhc_started=False, dhc_active=False, n_nonfinite=0))
     return pd.DataFrame(rows)[COLUMNS]
 

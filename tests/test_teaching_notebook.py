@@ -31,9 +31,17 @@ def test_with_the_worked_solutions_every_check_says_right(tmp_path):
     assert res["toy_median_error_k3"] > res["toy_median_error_k8"]
     assert res["offset_bare_sim"] > 0.1 and abs(res["offset_dhc_ss"]) < 1e-6 and res["wrapper_equals_loop"]
     assert not res["paper_at_equilibrium_active"] and res["paper_from_rest_active"]
-    assert abs(res["paper_first_A"] - 1) < 1e-6 and res["paper_first_B"] < 1e-6
+    assert abs(res["paper_first_A"] - 1) < 1e-6 and res["paper_first_B"] is None and res["paper_first_B_floor"] > 0
+    assert res["paper_from_rest_diverged"] is True
     for stem in ("fig_00_dhc_loop", "fig_00_algorithm1"):
         assert (tmp_path / "figures" / f"{stem}.png").stat().st_size > 1000
+    from PIL import Image
+
+    # The run from rest is driven by rounding: its figure says so, for make check.
+    with Image.open(tmp_path / "figures" / "fig_00_algorithm1.png") as im:
+        assert im.info.get("rounding_sensitive") == "1"
+    with Image.open(tmp_path / "figures" / "fig_00_dhc_loop.png") as im:
+        assert "rounding_sensitive" not in im.info
 
 
 @pytest.mark.notebook

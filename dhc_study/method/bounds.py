@@ -310,7 +310,8 @@ def noise_sigma_estimate(residual_fro, G_hat, n: int, m: int, k: int) -> np.ndar
 
 
 _FIELDS = ("error", "loose_oracle", "loose_plugin", "loose_data", "tight_oracle", "tight_plugin", "tight_data",
-           "rigorous", "apriori", "apriori_hp", "kappa_clean", "kappa_noisy", "tan_theta_clean", "tan_theta_noisy",
+           "rigorous", "rigorous_rounding", "apriori", "apriori_hp", "kappa_clean", "kappa_noisy", "tan_theta_clean",
+           "tan_theta_noisy",
            "eta", "first_order_ok", "ds_over_dH", "sigma_hat", "zhat_norm", "z_norm")
 
 
@@ -328,6 +329,11 @@ class DMDcBounds:
         Cor. 2.4 under the same three readings.
     rigorous : ndarray
         The a-posteriori bound (always valid; realised noise norms, clean :math:`\\sigma_q`).
+    rigorous_rounding : ndarray
+        The part of ``rigorous`` that is realised rounding: :math:`(\\|r\\|/\\sigma_q +
+        \\|\\hat H^T\\hat r\\|/\\sigma_q^2)/\\|z\\|`, the clean residual and the computed fit's optimality
+        residual, both zero in exact arithmetic. Where it is not negligible the bound's value depends on
+        the machine's rounding (another BLAS kernel, another CPU), although it holds on each.
     apriori : ndarray
         The a-priori bound (realised noise norms; inf where :math:`\\eta \\ge 1`).
     apriori_hp : ndarray
@@ -357,6 +363,7 @@ class DMDcBounds:
     tight_plugin: np.ndarray
     tight_data: np.ndarray
     rigorous: np.ndarray
+    rigorous_rounding: np.ndarray
     apriori: np.ndarray
     apriori_hp: np.ndarray
     kappa_clean: np.ndarray
@@ -500,7 +507,10 @@ def dmdc_bounds(Xi, U, Xi_P, dXi, dXi_P, G_true, G_hat, norm: str = "2",
 
     # Rigorous bounds (spectral ||delta H|| and sigma_q; the other norms in `norm`).
     r_norm = nrm(r_c)
-    rig = rigorous_bound(sq, dH2, d_s, zhat, nrm(R_n), nrm(R_n @ np.swapaxes(Om_n, -1, -2)), r_norm, z)
+    HTr = nrm(R_n @ np.swapaxes(Om_n, -1, -2))
+    rig = rigorous_bound(sq, dH2, d_s, zhat, nrm(R_n), HTr, r_norm, z)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rig_round = (r_norm / sq + HTr / (sq * sq)) / z        # its rounding terms (DMDcBounds.rigorous_rounding)
     apr = apriori_bound(sq, dH2, d_s, z, r_norm)
     if noise_sigma is None:
         apr_hp = np.full(batch, np.nan)
@@ -519,7 +529,8 @@ def dmdc_bounds(Xi, U, Xi_P, dXi, dXi_P, G_true, G_hat, norm: str = "2",
 
     return DMDcBounds(error=b(error), loose_oracle=b(loose_o), loose_plugin=b(loose_p), loose_data=b(loose_d),
                       tight_oracle=b(tight_o), tight_plugin=b(tight_p), tight_data=b(tight_d), rigorous=b(rig),
-                      apriori=b(apr), apriori_hp=b(apr_hp), kappa_clean=b(kappa_c), kappa_noisy=b(kappa_n),
+                      rigorous_rounding=b(rig_round), apriori=b(apr), apriori_hp=b(apr_hp), kappa_clean=b(kappa_c),
+                      kappa_noisy=b(kappa_n),
                       tan_theta_clean=b(tan_c), tan_theta_noisy=b(tan_n), eta=b(eta),
                       first_order_ok=b(first_order_ok), ds_over_dH=b(ds_over_dH), sigma_hat=b(sig_hat),
                       zhat_norm=b(zhat), z_norm=b(z), norm=norm)

@@ -21,6 +21,26 @@
      rasteriser is assumed on the machine);
    * executed notebooks: the same cells (their numbers are in ``data/``, compared above).
 
+**Rounding-sensitive trials.** Some trials sit on a threshold or amplify rounding (a closed loop on its
+stability boundary, DHC under measurement noise): another BLAS kernel or CPU changes their outcome, not only
+their last digits. A notebook finds them itself, by rerunning them with a negligible perturbation, and
+marks them (:mod:`.rounding`): a per-trial table has a boolean column ``rounding_sensitive``, and a row
+(CSV) or object (JSON) that aggregates trials has ``n_rounding_sensitive``, the number of marked trials it
+holds (a column ``n_rounding_sensitive:<column>`` counts them for that column only). The check then
+
+* skips the values of a marked trial (marked in either tree); its identifiers are still compared;
+* lets a count of a row holding ``k`` marked trials differ by up to ``k``, and a fraction by ``k / n``
+  (``n``: the row's trial count); its other statistics (medians, CIs, p-values) are not compared digit by
+  digit, and a note says so (they come from the same code as every other row, and their inputs are
+  compared trial by trial on the unmarked trials);
+* accepts a number of a rendered text (Markdown, LaTeX, a string in JSON) that differs only as a value
+  accepted under that slack does (``145`` vs ``149`` in Table I's Markdown when the CSV accepted it);
+* compares a figure that plots marked trials (``rounding_sensitive`` in its PNG text, written by
+  :func:`~dhc_study.pipeline.outputs.save_figure`) for validity and pixel size, and notes a pixel change.
+
+A value a notebook cannot resolve (a quantity below its numerical floor) is written as ``null`` or as a
+stated bound, never as digits.
+
 Files named ``example_*`` under ``data/`` are shipped inputs, not results.
 """
 from __future__ import annotations
@@ -38,8 +58,10 @@ import numpy as np
 import pandas as pd
 
 from . import manifest as mf
+from .rounding import N_SENSITIVE, SENSITIVE
 
-__all__ = ["Tolerance", "TOLERANCES", "PERCEPTUAL", "tolerance", "compare_trees", "verify_tree", "CheckReport"]
+__all__ = ["Tolerance", "TOLERANCES", "PERCEPTUAL", "SENSITIVE", "N_SENSITIVE", "tolerance", "compare_trees",
+           "verify_tree", "CheckReport"]
 
 
 @dataclass(frozen=True)
@@ -64,6 +86,9 @@ class Tolerance:
         Why this tolerance reflects the quantity's accuracy (solver tolerance, float floor, ...).
     compare : bool, default True
         False for machine measurements (timings), which are not compared.
+    kind : {"value", "count", "fraction"}, default "value"
+        How the quantity moves with a rounding-sensitive trial: a count by one, a fraction by one over the
+        trial count, any other statistic by an amount no rule bounds (module docstring).
     """
 
     file: str
@@ -72,7 +97,11 @@ class Tolerance:
     atol: float
     reason: str
     compare: bool = True
+    kind: str = "value"
 
+
+#: Columns or keys that give a row's trial count, for the slack of its fractions (first present wins).
+N_KEYS = ("n_trials", "n", "n_units")
 
 #: The one place where ``make check``'s tolerances are stated. ``file`` and ``key`` are glob patterns
 #: (``key`` is a CSV column or the last key of a JSON path); the first matching row applies.
@@ -83,9 +112,25 @@ TOLERANCES: tuple[Tolerance, ...] = (
     Tolerance("*", "*_s", 0, 0, "wall-clock time (seconds suffix): a measurement of the machine", compare=False),
     Tolerance("*", "seed", 0, 0, "identifiers are exact"),
     Tolerance("*", "trial", 0, 0, "identifiers are exact"),
-    Tolerance("*", "n_*", 0, 0, "counts of trials are exact: a different count is a different result"),
-    Tolerance("*", "flights", 0, 0, "counts of flights are exact"),
-    Tolerance("*", "crashed", 0, 0, "counts of crashed flights are exact"),
+    Tolerance("*", N_SENSITIVE, 0, 0, "how many rounding-sensitive trials a row holds: a property of the run "
+              "(another kernel marks other marginal trials); it sets the slack of the row's counts", compare=False),
+    Tolerance("*", SENSITIVE, 0, 0, "whether a trial is rounding-sensitive: a property of the run", compare=False),
+    Tolerance("*", "within*_ci*", 1e-6, 1e-12,
+              "the Wilson CI of a fraction within tolerance: a smooth function of an exact count; in a row holding "
+              "rounding-sensitive trials it moves with them by no simple rule, so it is not compared there"),
+    Tolerance("*", "n_*", 0, 0, "counts of trials are exact: a different count is a different result", kind="count"),
+    Tolerance("*", "flights", 0, 0, "counts of flights are exact", kind="count"),
+    Tolerance("*", "crashed", 0, 0, "counts of crashed flights are exact", kind="count"),
+    Tolerance("*planar*", "started", 0, 1e-12, "a fraction of trials in which DHC started: exact", kind="fraction"),
+    Tolerance("*planar*", "active", 0, 1e-12, "a fraction of trials in which DHC is active: exact", kind="fraction"),
+    Tolerance("*planar*", "rho_A_above_1", 0, 1e-12, "a fraction of trials: exact", kind="fraction"),
+    Tolerance("*planar*", "diverged", 0, 0, "a fraction (or flag) of diverged trials: exact", kind="fraction"),
+    Tolerance("*planar*", "failed", 0, 0, "a fraction of failed trials: exact", kind="fraction"),
+    Tolerance("*", "fraction_*", 0, 1e-12, "a fraction of trials: exact up to the division", kind="fraction"),
+    Tolerance("*", "within*", 0, 1e-12, "a fraction of trials within a tolerance: exact up to the division",
+              kind="fraction"),
+    Tolerance("*", "share_*", 0, 1e-12, "a share of paired trials: exact up to the division", kind="fraction"),
+    Tolerance("*", "frac_*", 0, 1e-12, "a fraction of trials: exact up to the division", kind="fraction"),
     Tolerance("*planar*", "rho_A_median", 0, 0,
               "spectral radius of Algorithm 1's model in runs that diverge: the divergence amplifies rounding "
               "(5 % seen between two BLAS kernels on the smoke set); the verdict uses only whether it exceeds 1, "
@@ -98,15 +143,23 @@ TOLERANCES: tuple[Tolerance, ...] = (
               "a ratio of two steady-state errors: when both sit at the QP's resolution (~1e-7 m, e.g. the "
               "DHC and DHC-paper-pinv y errors) it carries a few per cent (4 % seen between OpenBLAS "
               "kernels); the headline prints two digits"),
-    Tolerance("*planar*", "*sse*", 1e-6, 1e-7,
-              "steady-state errors in metres: the MPC's QP is solved by OSQP to eps_abs = eps_rel = 1e-7, "
-              "which resolves positions to ~1e-7 m; digits below are the solver's floating-point floor "
-              "(the DHC z error of ~5e-11 m changes in its 4th digit between BLAS kernels)"),
-    Tolerance("*table1*", "*sse*", 1e-6, 1e-7, "Table I steady-state errors: as the planar trials (QP resolution)"),
-    Tolerance("figures/table1.md", "*", 1e-3, 1e-7,
-              "Table I as displayed: rounded to 3-4 digits; its errors in metres at the QP resolution"),
-    Tolerance("figures/table1.tex", "*", 1e-3, 1e-7,
-              "Table I as displayed: rounded to 3-4 digits; its errors in metres at the QP resolution"),
+    Tolerance("*planar*", "*sse*", 1e-6, 1e-6,
+              "steady-state errors in metres, to 1 µm: a physical resolution (motion capture resolves ~0.1 mm; "
+              "the verdicts use 1 cm) above the solvers' resolution: the MPC's QP is solved by OSQP to 1e-7, and "
+              "DeePC's Hankel-matrix solve resolves its steady state to a few 1e-7 m (relative changes of 1e-14 "
+              "in m moved it by up to 2e-6 m in a few trials, which the perturbation reruns mark); digits "
+              "below are the solvers' floating-point floor (a DHC z error of ~5e-11 m changes in its 4th digit "
+              "between BLAS kernels)"),
+    Tolerance("*planar*", "end_error_m", 1e-6, 1e-6,
+              "distance from the target at the last sample (m): the detector of rounding amplification of the "
+              "perturbation reruns (dhc_study.pipeline.rounding.PROBES, at 1 µm), not a result: a loop that does "
+              "not settle carries amplified rounding in it (8e-6 relative seen for a not-settled SFC trial "
+              "between two BLAS kernels)", compare=False),
+    Tolerance("*table1*", "*sse*", 1e-6, 1e-6, "Table I steady-state errors: as the planar trials (1 µm)"),
+    Tolerance("figures/table1.md", "*", 1e-3, 1e-6,
+              "Table I as displayed: rounded to 3-4 digits; its errors in metres to 1 µm (as the trials)"),
+    Tolerance("figures/table1.tex", "*", 1e-3, 1e-6,
+              "Table I as displayed: rounded to 3-4 digits; its errors in metres to 1 µm (as the trials)"),
     Tolerance("*planar*", "*settling*", 0, 1e-9,
               "settling times are whole multiples of the sample time: a different value is a different "
               "sample, i.e. a real change"),
@@ -165,6 +218,39 @@ def _agree(a: float, b: float, t: Tolerance) -> bool:
     return abs(a - b) <= t.atol + t.rtol * max(abs(a), abs(b))
 
 
+def _agree_sensitive(a: float, b: float, t: Tolerance, k: int, n: float | None, report) -> bool | None:
+    """Agreement of a number in a row holding ``k`` rounding-sensitive trials of ``n``; ``None``: not compared."""
+    if bool(_agree(a, b, t)):
+        return True
+    if k <= 0:
+        return False
+    if t.kind == "value":
+        return None
+    if math.isnan(a) or math.isnan(b) or math.isinf(a) or math.isinf(b):
+        return False
+    slack = k if t.kind == "count" else (k / n if n else math.inf)
+    ok = bool(abs(a - b) <= t.atol + slack * (1 + 1e-9))
+    if ok and report is not None:
+        report.accepted.add((float(a), float(b)))
+    return ok
+
+
+def _text(x: pd.Series) -> np.ndarray:
+    return x.astype(object).where(x.notna(), "<na>").astype(str).to_numpy()
+
+
+def _boolish(x: pd.Series) -> bool:
+    return pd.api.types.is_bool_dtype(x) or set(x.dropna().astype(str).str.lower()) <= {"true", "false"}
+
+
+def _row_n(get) -> float | None:
+    for key in N_KEYS:
+        v = get(key)
+        if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and v == v and v > 0:
+            return float(v)
+    return None
+
+
 @dataclass
 class CheckReport:
     """Outcome of a check: ``problems`` is empty when everything matches; ``notes`` are informational.
@@ -177,11 +263,15 @@ class CheckReport:
         Every mismatch, one line each.
     notes : list of str
         Informational lines (e.g. values below their display threshold).
+    accepted : set of (float, float)
+        Pairs of numbers accepted only under the slack of rounding-sensitive trials, so that their
+        renderings in text are accepted too.
     """
 
     compared: list[str] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    accepted: set = field(default_factory=set)
 
     @property
     def ok(self) -> bool:
@@ -202,47 +292,85 @@ def _files(root: Path, dirs=RESULT_DIRS) -> set[str]:
 
 
 # ---------------------------------------------------------------- numbers
-def _compare_csv(rel: str, a: Path, b: Path) -> list[str]:
+def _compare_csv(rel: str, a: Path, b: Path, report: CheckReport | None = None) -> list[str]:
     da, db = pd.read_csv(a, comment=None), pd.read_csv(b, comment=None)
     if list(da.columns) != list(db.columns):
         return [f"columns differ: {list(da.columns)} vs {list(db.columns)}"]
     if da.shape != db.shape:
         return [f"shape differs: {da.shape} vs {db.shape}"]
-    problems = []
+    # Rounding-sensitive trials (either tree) and the rows that aggregate them (module docstring).
+    marked = np.zeros(len(da), bool)
+    if SENSITIVE in da.columns:
+        marked = (da[SENSITIVE].astype(str).str.lower() == "true").to_numpy() | \
+                 (db[SENSITIVE].astype(str).str.lower() == "true").to_numpy()
+    def _count(col):
+        return np.maximum(da[col].fillna(0).to_numpy(int), db[col].fillna(0).to_numpy(int)) if col in da.columns \
+            else np.zeros(len(da), int)
+
+    k_row = _count(N_SENSITIVE)
+    n_rows = [_row_n(lambda c, i=i: da[c].iloc[i] if c in da.columns else None) for i in range(len(da))]
+    problems, skipped = [], 0
     for col in da.columns:
         x, y = da[col], db[col]
         t = tolerance(rel, col)
-        if not t.compare:
+        if not t.compare or col.startswith(N_SENSITIVE):
             continue
-        if pd.api.types.is_numeric_dtype(x) and pd.api.types.is_numeric_dtype(y) \
-                and not pd.api.types.is_bool_dtype(x):
+        # A column of its own count (n_rounding_sensitive:<column>) adds to the row's.
+        k = np.maximum(k_row, _count(f"{N_SENSITIVE}:{col}"))
+        numeric = pd.api.types.is_numeric_dtype(x) and pd.api.types.is_numeric_dtype(y) \
+            and not pd.api.types.is_bool_dtype(x)
+        # A marked trial's values (numbers, flags) are not compared; its identifiers (labels, trial, seed) are.
+        identifier = col in ("trial", "seed") or not (numeric or _boolish(x))
+        skip = np.zeros(len(da), bool) if identifier else marked
+        if numeric:
             xa, ya = x.to_numpy(float), y.to_numpy(float)
-            bad = np.array([not _agree(u, v, t) for u, v in zip(xa, ya)], dtype=bool)
+            bad = np.zeros(len(da), bool)
+            for i in np.flatnonzero(~skip):
+                ok = _agree_sensitive(xa[i], ya[i], t, int(k[i]), n_rows[i], report)
+                skipped += ok is None
+                bad[i] = ok is False
             if bad.any():
                 i = int(np.flatnonzero(bad)[0])
                 problems.append(f"column {col!r}: {int(bad.sum())} values differ beyond rtol {t.rtol:g}, "
                                 f"atol {t.atol:g} (first at row {i + 2}: {xa[i]!r} vs {ya[i]!r}; {t.reason})")
-        elif not x.astype(str).equals(y.astype(str)):
-            i = int(np.flatnonzero(x.astype(str).to_numpy() != y.astype(str).to_numpy())[0])
-            problems.append(f"column {col!r}: text differs (first at row {i + 2}: {x.iloc[i]!r} vs {y.iloc[i]!r})")
+        else:
+            diff = (_text(x) != _text(y)) & ~skip
+            if diff.any():
+                i = int(np.flatnonzero(diff)[0])
+                problems.append(f"column {col!r}: text differs (first at row {i + 2}: {x.iloc[i]!r} vs "
+                                f"{y.iloc[i]!r})")
+    if report is not None and (marked.any() or skipped):
+        report.notes.append(f"{rel}: {int(marked.sum())} rounding-sensitive trials not compared value by value; "
+                            f"{skipped} statistics of rows holding such trials not compared digit by digit")
     return problems
 
 
-def _compare_json(rel: str, x, y, where: str = "$", key: str = "") -> list[str]:
+def _compare_json(rel: str, x, y, where: str = "$", key: str = "", k: int = 0, n: float | None = None,
+                  report: CheckReport | None = None, deferred: list | None = None) -> list[str]:
     if isinstance(x, dict) and isinstance(y, dict):
         if set(x) != set(y):
             return [f"{where}: keys differ: {sorted(set(x) ^ set(y))}"]
-        return [p for k in x if tolerance(rel, k).compare
-                for p in _compare_json(rel, x[k], y[k], f"{where}.{k}", k)]
+        if N_SENSITIVE in x:
+            k = max(k, int(x.get(N_SENSITIVE) or 0), int(y.get(N_SENSITIVE) or 0))
+            n = _row_n(x.get) or n
+        return [p for kk in x if tolerance(rel, kk).compare
+                for p in _compare_json(rel, x[kk], y[kk], f"{where}.{kk}", kk, k, n, report, deferred)]
     if isinstance(x, list) and isinstance(y, list):
         if len(x) != len(y):
             return [f"{where}: lengths differ ({len(x)} vs {len(y)})"]
-        return [p for i, (u, v) in enumerate(zip(x, y)) for p in _compare_json(rel, u, v, f"{where}[{i}]", key)]
+        return [p for i, (u, v) in enumerate(zip(x, y))
+                for p in _compare_json(rel, u, v, f"{where}[{i}]", key, k, n, report, deferred)]
     numeric = (int, float)
     if isinstance(x, numeric) and isinstance(y, numeric) and not isinstance(x, bool) and not isinstance(y, bool):
         t = tolerance(rel, key)
-        return [] if _agree(float(x), float(y), t) else [f"{where}: {x!r} vs {y!r} (rtol {t.rtol:g}, "
-                                                           f"atol {t.atol:g}: {t.reason})"]
+        ok = _agree_sensitive(float(x), float(y), t, k, n, report)
+        if ok is None and report is not None:
+            report.notes.append(f"{rel}: {where} holds {k} rounding-sensitive trials: not compared digit by digit")
+        return [] if ok is not False else [f"{where}: {x!r} vs {y!r} (rtol {t.rtol:g}, atol {t.atol:g}: "
+                                          f"{t.reason})"]
+    if isinstance(x, str) and isinstance(y, str) and x != y and deferred is not None:
+        deferred.append((where, x, y))      # a rendering: compared once every number has been (text rule)
+        return []
     return [] if x == y else [f"{where}: {x!r} vs {y!r}"]
 
 
@@ -256,18 +384,30 @@ def _last_place(token: str) -> float:
     return 10.0 ** (exp - _decimals(token))
 
 
-def _compare_text(rel: str, a: Path, b: Path) -> list[str]:
-    ta, tb = a.read_text(), b.read_text()
+def _rendered_as_accepted(u: str, v: str, accepted) -> bool:
+    """True when numbers ``u`` and ``v`` (as displayed) render a pair accepted under rounding-sensitive slack."""
+    fu, fv = float(u), float(v)
+    tu, tv = 1.01 * _last_place(u), 1.01 * _last_place(v)
+    return any(abs(fu - a * s) <= tu and abs(fv - b * s) <= tv
+               for a, b in accepted for s in (1.0, 100.0, 1000.0))
+
+
+def _compare_strings(rel: str, ta: str, tb: str, report: CheckReport | None = None) -> list[str]:
     if _NUM.sub("#", ta) != _NUM.sub("#", tb):
         return ["text (outside numbers) differs"]
     t = tolerance(rel, "*")
+    accepted = report.accepted if report is not None else set()
     bad = []
     for u, v in zip(_NUM.findall(ta), _NUM.findall(tb)):
         # Displayed numbers are rounded: one unit in the last printed place is allowed too.
         tol = max(t.atol + t.rtol * max(abs(float(u)), abs(float(v))), 1.01 * max(_last_place(u), _last_place(v)))
-        if abs(float(u) - float(v)) > tol:
+        if abs(float(u) - float(v)) > tol and not _rendered_as_accepted(u, v, accepted):
             bad.append((u, v))
     return [f"{len(bad)} numbers differ beyond display rounding (first {bad[0][0]} vs {bad[0][1]})"] if bad else []
+
+
+def _compare_text(rel: str, a: Path, b: Path, report: CheckReport | None = None) -> list[str]:
+    return _compare_strings(rel, a.read_text(), b.read_text(), report)
 
 
 # ---------------------------------------------------------------- figures
@@ -288,6 +428,17 @@ def _png_pixels(path: Path) -> np.ndarray:
 
     with Image.open(path) as im:
         return np.asarray(im.convert("RGBA"), dtype=float) / 255.0
+
+
+def _png_sensitive(path: Path) -> int:
+    """How many rounding-sensitive trials a PNG says it plots (its ``rounding_sensitive`` text; 0 if none)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return int(im.info.get(SENSITIVE, 0) or 0)
+    except (OSError, ValueError):
+        return 0
 
 
 def _compare_png(a: Path, b: Path) -> list[str]:
@@ -316,14 +467,17 @@ def _compare_figure(rel: str, ref: Path, new: Path, report: CheckReport) -> list
         size_a, size_b = ia["pages"], ib["pages"]
     if size_a != size_b:
         return [f"size differs: {size_a} vs {size_b}"]
-    if rel.endswith(".png"):
-        problems = _compare_png(a, b)
-    else:
-        twin = rel[:-4] + ".png"
-        if (ref / twin).is_file() and (new / twin).is_file():
-            problems = [f"not byte-identical and its PNG twin {p}" for p in _compare_png(ref / twin, new / twin)]
-        else:
-            problems = ["not byte-identical, and no PNG twin to compare its pixels"]
+    png = rel if rel.endswith(".png") else rel[:-4] + ".png"
+    if not ((ref / png).is_file() and (new / png).is_file()):
+        return ["not byte-identical, and no PNG twin to compare its pixels"]
+    problems = _compare_png(ref / png, new / png)
+    if rel != png:
+        problems = [f"not byte-identical and its PNG twin {p}" for p in problems]
+    k = max(_png_sensitive(ref / png), _png_sensitive(new / png))
+    if problems and k:
+        report.notes.append(f"{rel}: plots {k} rounding-sensitive trials; valid and of the same size, its pixels "
+                            f"are not compared ({problems[0]})")
+        return []
     if not problems:
         why = ("same renderer: the plotted data differ in their last digits"
                if _renderer(ref, rel) == _renderer(new, rel) else "another renderer")
@@ -351,16 +505,22 @@ def compare_trees(reference, regenerated, report: CheckReport | None = None) -> 
         report.problems.append(f"{rel}: committed but not regenerated")
     for rel in sorted(fn - fr):
         report.problems.append(f"{rel}: regenerated but not committed")
-    for rel in sorted(fr & fn):
+    # Numbers first (CSV, JSON), renderings after, so that a rendering sees every accepted pair.
+    texts = (".md", ".tex", ".txt")
+    deferred: list = []
+    for rel in sorted(fr & fn, key=lambda r: (Path(r).suffix.lower() in texts, r)):
         a, b = ref / rel, new / rel
         suffix = a.suffix.lower()
         try:
             if suffix == ".csv":
-                probs = _compare_csv(rel, a, b)
+                probs = _compare_csv(rel, a, b, report)
             elif suffix == ".json":
-                probs = _compare_json(rel, json.loads(a.read_text()), json.loads(b.read_text()))
-            elif suffix in (".md", ".tex", ".txt"):
-                probs = _compare_text(rel, a, b)
+                strings: list = []
+                probs = _compare_json(rel, json.loads(a.read_text()), json.loads(b.read_text()), report=report,
+                                      deferred=strings)
+                deferred.extend((rel, *d) for d in strings)
+            elif suffix in texts:
+                probs = _compare_text(rel, a, b, report)
             elif suffix in (".png", ".pdf"):
                 probs = _compare_figure(rel, ref, new, report)
             elif suffix == ".ipynb":
@@ -371,6 +531,8 @@ def compare_trees(reference, regenerated, report: CheckReport | None = None) -> 
             probs = [f"could not compare: {exc!r}"]
         report.compared.append(rel)
         report.problems.extend(f"{rel}: {p}" for p in probs)
+    for rel, where, x, y in deferred:
+        report.problems.extend(f"{rel}: {where}: {p} ({x!r} vs {y!r})" for p in _compare_strings(rel, x, y, report))
     if not report.compared:
         report.problems.append("nothing to compare (no data/ or figures/ files found)")
     return report

@@ -134,7 +134,7 @@ def output_dirs(out_dir) -> tuple[Path, Path]:
     return data, figs
 
 
-def save_figure(fig, stem, formats=("png", "pdf"), dpi: int = 200) -> list[Path]:
+def save_figure(fig, stem, formats=("png", "pdf"), dpi: int = 200, rounding_sensitive: int = 0) -> list[Path]:
     """Save ``fig`` as ``stem.png`` and ``stem.pdf`` atomically; returns the paths.
 
     PDF metadata dates are removed so that the same figure gives the same bytes.
@@ -149,12 +149,20 @@ def save_figure(fig, stem, formats=("png", "pdf"), dpi: int = 200) -> list[Path]
         Formats to write.
     dpi : int, default 200
         Resolution of raster formats.
+    rounding_sensitive : int, default 0
+        How many rounding-sensitive trials the figure plots (:mod:`.rounding`); written into the PNG's
+        text so that ``make check`` compares its pixels only when it plots none.
     """
     stem = Path(stem)
     paths = []
+    k = int(rounding_sensitive)
+    if k < 0:
+        raise ValueError(f"rounding_sensitive must be a count >= 0; got {rounding_sensitive!r}")
     for fmt in formats:
         target = stem.with_suffix("." + fmt)
         meta = {"CreationDate": None} if fmt == "pdf" else ({"Software": None} if fmt == "png" else None)
+        if k and fmt == "png":
+            meta["rounding_sensitive"] = str(k)
         with atomic_path(target) as tmp:
             fig.savefig(tmp, format=fmt, dpi=dpi, metadata=meta, bbox_inches="tight")
         paths.append(target)

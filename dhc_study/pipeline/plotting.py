@@ -58,7 +58,7 @@ def figure(width: str | float = "column", height: float | None = None, **subplot
     return plt.subplots(figsize=(float(w), h), **subplots_kw)
 
 
-def save(fig, stem, close: bool = False):
+def save(fig, stem, close: bool = False, rounding_sensitive: int | None = None):
     """Write ``fig`` as ``stem.png`` and ``stem.pdf`` atomically; returns the paths.
 
     Parameters
@@ -69,8 +69,12 @@ def save(fig, stem, close: bool = False):
         Output path without extension.
     close : bool, default False
         Close the figure afterwards (in loops, to free memory).
+    rounding_sensitive : int, optional
+        How many rounding-sensitive trials it plots (:mod:`.rounding`); default: the figure's own
+        ``rounding_sensitive`` attribute, set by the plotting function that drew it, else 0.
     """
-    paths = save_figure(fig, stem)
+    k = getattr(fig, "rounding_sensitive", 0) if rounding_sensitive is None else rounding_sensitive
+    paths = save_figure(fig, stem, rounding_sensitive=k)
     if close:
         plt.close(fig)
     return paths

@@ -84,7 +84,8 @@ def trial_metrics(t, X, U, target, ss_window: int = 20, threshold: float = 0.02,
     Returns
     -------
     dict of ndarray, shape (N,)
-        ``stable, diverged, settling_time, effort, sse_y, sse_z, overshoot``. ``stable`` is False for a
+        ``stable, diverged, settling_time, effort, sse_y, sse_z, overshoot, end_error_m`` (the distance
+        from the target at the last sample, inf once non-finite). ``stable`` is False for a
         trial that diverged *or* did not settle into the band by the end; ``diverged`` marks the first
         (non-finite, or beyond ``bound``).
     """
@@ -109,6 +110,10 @@ def trial_metrics(t, X, U, target, ss_window: int = 20, threshold: float = 0.02,
         xmax = pos.max(axis=1)
         os = np.maximum(0.0, xmax - xs) / np.abs(xs)
         overshoot = os.max(axis=1)
+        # Distance from the target at the last sample, for every trial (inf once non-finite): where a
+        # bounded loop that never settles ends up, and the quantity that shows a loop amplifying rounding.
+        end = np.hypot(pos[:, -1, 0] - target[0], pos[:, -1, 1] - target[1])
+        end = np.where(finite, end, np.inf)
     nan = np.full(N, np.nan)
     # "Unstable" (Table I) is diverged *or* not settled by the end; "diverged" separates the first.
     diverged = ~(bounded & (np.abs(np.nan_to_num(X[:, -1, 2], nan=np.inf)) < bound))
@@ -117,7 +122,7 @@ def trial_metrics(t, X, U, target, ss_window: int = 20, threshold: float = 0.02,
                effort=np.where(stable, effort, nan),
                sse_y=np.where(stable, sse[:, 0], nan),
                sse_z=np.where(stable, sse[:, 1], nan),
-               overshoot=np.where(stable, overshoot, nan))
+               overshoot=np.where(stable, overshoot, nan), end_error_m=end)
     return out
 
 

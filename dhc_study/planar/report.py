@@ -26,6 +26,8 @@ import math
 import numpy as np
 import pandas as pd
 
+from ..pipeline.rounding import N_SENSITIVE, count as n_sensitive
+
 from .plant import IXX_NOM, M_NOM
 from .study import CONTROLLER_CLASS, PAPER_TRIALS, TARGET
 
@@ -237,8 +239,12 @@ def paired_comparison(trials: pd.DataFrame, a: str, b: str, case: str, metric: s
     n = int(len(common))
     nb, nw = int(better.sum()), int(worse.sum())
     lo, hi = wilson_ci(nb, n, level)
-    return dict(a=a, b=b, case=case, metric=metric, n=n, n_better=nb, n_worse=nw, n_tie=n - nb - nw,
-                share_better=nb / n if n else np.nan, ci_lo=lo, ci_hi=hi, p_sign=sign_test(nb, nw))
+    out = dict(a=a, b=b, case=case, metric=metric, n=n, n_better=nb, n_worse=nw, n_tie=n - nb - nw,
+               share_better=nb / n if n else np.nan, ci_lo=lo, ci_hi=hi, p_sign=sign_test(nb, nw))
+    if "rounding_sensitive" in da.columns:
+        # A pair is as sensitive as either of its trials (make check's slack on the counts).
+        out[N_SENSITIVE] = int((da["rounding_sensitive"].to_numpy(bool) | db["rounding_sensitive"].to_numpy(bool)).sum())
+    return out
 
 
 def paired_table(trials: pd.DataFrame, a: str, others=None, metric: str = "sse", plausible_only: bool = False,
@@ -326,6 +332,8 @@ def table1(trials: pd.DataFrame, level: float = 0.95, tol: float = TOL_M, n_boot
             n_div = int(d["diverged"].sum())
             row = dict(case=case, controller=ctrl, **{"class": controller_class(ctrl)}, n_trials=len(d),
                        n_unstable=int((~stable).sum()), n_diverged=n_div, n_unsettled=int((~stable).sum()) - n_div)
+            if "rounding_sensitive" in d.columns:
+                row[N_SENSITIVE] = n_sensitive(d)
             for k, met in enumerate(METRICS):
                 v = st[met].to_numpy(float)
                 v = v[np.isfinite(v)]
@@ -476,7 +484,8 @@ def scenario_table(trials: pd.DataFrame, tol: float = TOL_M, level: float = 0.95
                              n_trials=len(d), n_diverged=n_div, n_unsettled=int((~stable).sum()) - n_div,
                              sse_median=float(np.median(e)) if e.size else np.nan, sse_ci_lo=lo, sse_ci_hi=hi,
                              sse_lo=s_lo, sse_hi=s_hi, within_tol=float(within.mean()),
-                             within_tol_ci_lo=wlo, within_tol_ci_hi=whi))
+                             within_tol_ci_lo=wlo, within_tol_ci_hi=whi,
+                             **({N_SENSITIVE: n_sensitive(d)} if "rounding_sensitive" in d.columns else {})))
     return pd.DataFrame(rows)
 
 
@@ -533,7 +542,9 @@ def ablation_table(trials: pd.DataFrame, infos: dict, labels: dict | None = None
                              active=cnt.get("dhc_active", np.nan),
                              sse_y_median=st["sse_y"].median(), sse_z_median=st["sse_z"].median(),
                              sse_z_q975=st["sse_z"].quantile(0.975), within_tol=float(within.mean()),
-                             settling_median=st["settling_time"].median()))
+                             settling_median=st["settling_time"].median(),
+                             **({N_SENSITIVE: n_sensitive(d), "n_trials": len(d)}
+                                if "rounding_sensitive" in d.columns else {})))
     return pd.DataFrame(rows)
 
 
@@ -645,6 +656,7 @@ def plot_sse(trials: pd.DataFrame, controllers=None, floor: float = 1e-12, tol: 
     cases = list(dict.fromkeys(trials["case"]))
     ctrls = controllers or list(dict.fromkeys(trials["controller"]))
     fig, axes = plotting.figure("page", 3.8, nrows=2, ncols=len(cases), sharex=True, sharey=True, squeeze=False)
+    fig.rounding_sensitive = n_sensitive(trials[trials["controller"].isin(ctrls)])   # read by plotting.save
     for j, case in enumerate(cases):
         for name in ctrls:
             d = trials[(trials["case"] == case) & (trials["controller"] == name)]
@@ -693,6 +705,7 @@ def plot_scenario(trials: pd.DataFrame, scenario: str, floor: float = 1e-12, tol
     d0 = trials[trials["scenario"] == scenario]
     cases = list(dict.fromkeys(d0["case"]))
     fig, axes = plotting.figure("column", 2.4, nrows=1, ncols=max(1, len(cases)), sharey=True, squeeze=False)
+    fig.rounding_sensitive = n_sensitive(d0)   # read by plotting.save
     for j, case in enumerate(cases):
         ax = axes[0, j]
         for name, d in d0[d0["case"] == case].groupby("controller", sort=False):
@@ -773,6 +786,8 @@ def headlines(trials: pd.DataFrame, infos: dict, cfg, tab: pd.DataFrame | None =
                            median_settling_time=_num(r["settling_time_median"]),
                            within_tol=_num(r["within_tol"]),
                            within_tol_ci=[_num(r["within_tol_ci_lo"]), _num(r["within_tol_ci_hi"])])
+            if N_SENSITIVE in r:
+                h[name].update({N_SENSITIVE: int(r[N_SENSITIVE]), "n_trials": int(r["n_trials"])})
             h[name].update({k: v for k, v in infos[case]["counters"].get(name, {}).items() if k.startswith("dhc_")})
         h["n_nonphysical_draws"] = int(infos[case]["n_nonphysical"])
         h["n_plausible_draws"] = int(infos[case].get("n_plausible", 0))
@@ -1044,11 +1059,14 @@ def perturbation_table(base: pd.DataFrame, perturbed: pd.DataFrame, tol: float =
     wb = b["stable"].astype(bool) & (b["sse_y"] < tol) & (b["sse_z"] < tol)
     d = pd.DataFrame({"delta": (eb - ea).abs(), "moved": (eb - ea).abs() > moved, "flip": wa != wb,
                       "within_base": wa, "within_perturbed": wb})
+    if "rounding_sensitive" in a.columns:
+        d["rounding_sensitive"] = a["rounding_sensitive"].astype(bool)
     d = d.reset_index()
     rows = []
     for (case, ctrl), g in d.groupby(["case", "controller"], sort=True):
         delta = g["delta"].to_numpy(float)
         rows.append(dict(case=case, controller=ctrl, n_trials=len(g), n_moved=int(g["moved"].sum()),
                          n_flipped=int(g["flip"].sum()), max_delta_m=float(np.nanmax(delta)) if len(g) else np.nan,
-                         within_base=float(g["within_base"].mean()), within_perturbed=float(g["within_perturbed"].mean())))
+                         within_base=float(g["within_base"].mean()), within_perturbed=float(g["within_perturbed"].mean()),
+                         **({N_SENSITIVE: n_sensitive(g)} if "rounding_sensitive" in g.columns else {})))
     return pd.DataFrame(rows)

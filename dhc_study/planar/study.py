@@ -41,7 +41,7 @@ from .plant import G, IXX_NOM, M_NOM, THRUST_MAX, PlanarQuadrotor, draw_paramete
 __all__ = ["BASE_CONTROLLERS", "BASELINES", "CONTROLLER_CLASS", "DEFAULT_DHC_VARIANTS", "COLUMNS",
            "PlanarConfig", "validate_config", "case_parameters", "exogenous", "reference_signal", "simulate",
            "run_case", "run_study", "run_scenarios", "mpc_closed_loop_radius", "sfc_gain_check",
-           "sfc_stability_margin", "paper_readings", "algorithm1_study", "SS_VARIANT"]
+           "sfc_stability_margin", "paper_readings", "algorithm1_study", "perturbed", "SS_VARIANT"]
 
 BASE_CONTROLLERS = ("SFC", "MPC", "MRAC")
 #: Baselines of :mod:`dhc_study.planar.baselines` (run when that module provides them).
@@ -63,7 +63,8 @@ DEFAULT_DHC_VARIANTS = {"DHC-ss": {"variant": SS_VARIANT, "max_correction": MAX_
                         "DHC-paper-pinv": {"variant": "paper-pinv"},
                         "DHC-inverse": {"variant": "inverse", "max_correction": MAX_CORRECTION}}
 COLUMNS = ["case", "sigma", "trial", "seed", "controller", "m", "Ixx", "stable", "settling_time", "effort",
-           "sse_y", "sse_z", "overshoot", "diverged", "plausible", "dhc_started", "dhc_active", "n_nonfinite"]
+           "sse_y", "sse_z", "overshoot", "end_error_m", "diverged", "plausible", "dhc_started", "dhc_active",
+           "n_nonfinite"]
 TARGET = (3.0, 5.0)
 PAPER_TRIALS = 10
 
@@ -172,6 +173,10 @@ class PlanarConfig:
     mpc_input_offset : 2 floats or None, default None
         MPC input penalised absolutely (a reading of the paper; see
         :class:`~dhc_study.planar.controllers.MPC`).
+    perturbation : float, default 0
+        Relative change of every trial's drawn m and Ixx, ``|perturbation| <= 1e-9``: the rerun
+        that finds rounding-sensitive trials (:func:`perturbed`). Not a parameter change: 1e-12
+        is far below any measurement of a mass, yet above the rounding of one step.
     """
 
     cases: dict = None
@@ -214,6 +219,7 @@ class PlanarConfig:
     mpc_input_offset: tuple | None = None
     integral_gate_speed: float | None = None
     integral_axes: str = "z"
+    perturbation: float = 0.0
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen: normalise once)
@@ -277,6 +283,11 @@ class PlanarConfig:
         set_("n_workers", check_int("n_workers", self.n_workers, minimum=1))
         set_("n_substeps", check_int("n_substeps", self.n_substeps, minimum=1))
         set_("x0", _as_float_tuple("x0", self.x0, 6))
+        p = _as_float_tuple("perturbation", (self.perturbation,), 1)[0]
+        if abs(p) > 1e-9:
+            raise ValueError(f"perturbation must be a relative change within +-1e-9 (a probe of rounding, not a "
+                             f"parameter change); got {self.perturbation!r}")
+        set_("perturbation", p)
         set_("target", _as_float_tuple("target", self.target, 2))
         if any(abs(v) < 1e-6 for v in self.target):
             raise ValueError(f"target must have non-zero y and z (the metrics are relative to it); got {self.target}")
@@ -585,7 +596,9 @@ def simulate(name: str, m, Ixx, cfg: PlanarConfig, noise=None, force=None, track
         The controller (for its counters).
     extra : dict
         Per-trial ``dhc_started`` (a model was adopted), ``dhc_active`` (the refined reference
-        differed from the reference after the initialisation), ``rho_max`` (if ``track_rho``),
+        differed from the reference after the initialisation by more than 1 µm, relative to
+        1 + |r|: smaller corrections are below the QP's resolution and their presence is decided by
+        rounding), ``rho_max`` (if ``track_rho``),
         ``n_nonfinite`` (controller-side bad-sample count).
     """
     m = np.asarray(m, float)
@@ -628,7 +641,8 @@ def simulate(name: str, m, Ixx, cfg: PlanarConfig, noise=None, force=None, track
                 rh = _refined(ctrl)
                 if getattr(d, "_initialised", True) and rh is not None:
                     diff = np.abs(rh - r[k, :2])
-                    active |= np.any(diff > 1e-9 * (1.0 + np.abs(r[k, :2])), axis=-1) & np.asarray(d.active, bool)
+                    # 1 µm (relative to 1 + |r|): the physical resolution make check uses for positions.
+                    active |= np.any(diff > 1e-6 * (1.0 + np.abs(r[k, :2])), axis=-1) & np.asarray(d.active, bool)
                 if track_rho:
                     A = np.asarray(d.A_hat, float)
                     ok = np.all(np.isfinite(A), axis=(-2, -1))
@@ -657,7 +671,7 @@ def run_case(case: str, cfg: PlanarConfig, keep_trajectories: bool = True):
     if case not in cfg.cases:
         raise ValueError(f"case must be one of {list(cfg.cases)}; got {case!r}")
     sigma = cfg.cases[case]
-    m, Ixx, n_nonphys = case_parameters(case, sigma, cfg.n_trials, cfg.seed, cfg.nonphysical)
+    m, Ixx, n_nonphys = _draws(case, sigma, cfg)
     noise, force = exogenous(case, cfg)
     ok = plausible(m, Ixx, cfg.plausible_thrust)
     frames, traj, counters = [], {}, {}
@@ -899,7 +913,7 @@ def paper_readings(cfg: PlanarConfig, n_trials: int = 100, readings: dict | None
     for label, (desc, over) in readings.items():
         c = cfg.replace(controllers=("MPC",), dhc_variants={}, n_trials=n_trials, **over)
         for case, sigma in c.cases.items():
-            m, Ixx, _ = case_parameters(case, sigma, c.n_trials, c.seed, c.nonphysical)
+            m, Ixx, _ = _draws(case, sigma, c)
             t, X, U, _, _ = simulate("MPC", m, Ixx, c, case=case)
             met = trial_metrics(t, X, U, c.target, ss_window=c.ss_window, require_settled=False)
             st = met["stable"] | ~met["diverged"]
@@ -920,8 +934,46 @@ def paper_readings(cfg: PlanarConfig, n_trials: int = 100, readings: dict | None
     return pd.DataFrame(rows)
 
 
+def perturbed(cfg: PlanarConfig, eps: float) -> PlanarConfig:
+    """``cfg`` with every trial's m and Ixx changed by the relative amount ``eps``.
+
+    The rerun that finds rounding-sensitive trials (:mod:`dhc_study.pipeline.rounding`). A relative
+    change of the physical parameters moves every trajectory by about ``eps`` without breaking any
+    exact structure of the problem (a reference that stays collinear, a mode that a zero initial
+    state leaves unexcited), as another BLAS kernel's rounding does, only larger.
+
+    Parameters
+    ----------
+    cfg : PlanarConfig
+        The run's parameters.
+    eps : float
+        Relative change, non-zero, ``|eps| <= 1e-9`` (e.g. +-1e-12).
+    """
+    if not isinstance(eps, (int, float, np.floating)) or not eps or abs(eps) > 1e-9:
+        raise ValueError(f"eps must be a non-zero relative change within +-1e-9; got {eps!r}")
+    return cfg.replace(perturbation=float(eps))
+
+
+def _draws(case: str, sigma: float, cfg: PlanarConfig):
+    """The trials' (m, Ixx, n_nonphysical) of ``case``, with ``cfg.perturbation`` applied."""
+    m, Ixx, n_nonphys = case_parameters(case, sigma, cfg.n_trials, cfg.seed, cfg.nonphysical)
+    if cfg.perturbation:
+        m, Ixx = m * (1 + cfg.perturbation), Ixx * (1 + cfg.perturbation)
+    return m, Ixx, n_nonphys
+
+
+def _moved(a: dict, b: dict) -> np.ndarray:
+    """Trials of :func:`algorithm1_study` whose outcome differs between two runs (``a`` and ``b``)."""
+    moved = (a["div"] != b["div"]) | (a["failed"] != b["failed"]) | ((a["rho"] > 1) != (b["rho"] > 1))
+    if a["has_dhc"]:
+        moved |= (a["started"] != b["started"]) | (a["active"] != b["active"])
+    with np.errstate(invalid="ignore"):
+        dr = np.abs(a["rms"] - b["rms"]) > 1e-7 + 1e-6 * np.fmax(np.abs(a["rms"]), np.abs(b["rms"]))
+    return moved | dr | (np.isnan(a["rms"]) != np.isnan(b["rms"]))
+
+
 def algorithm1_study(cfg: PlanarConfig, variants: dict, references: dict, n_trials: int = 50,
-                     fail_factor: float = 10.0) -> pd.DataFrame:
+                     fail_factor: float = 10.0, perturbation: float = 0.0) -> pd.DataFrame:
     """Algorithm 1 (and the fixes a reader would try) on references that excite it.
 
     Parameters
@@ -938,6 +990,11 @@ def algorithm1_study(cfg: PlanarConfig, variants: dict, references: dict, n_tria
         A trial *failed* if it diverged or its tracking RMS exceeds ``fail_factor`` times the MPC
         alone's on the same trial (a loop that stays bounded but tracks ten times worse has not
         repaired anything).
+    perturbation : float, default 0
+        When non-zero, every trial is run again twice with its m and Ixx changed by the relative
+        amounts +-``perturbation`` (:func:`perturbed`), and a row's ``n_rounding_sensitive`` counts
+        its trials whose outcome (started, active, diverged, failed, rho above 1, tracking RMS beyond
+        1e-6 relative) moved in either (:mod:`dhc_study.pipeline.rounding`).
 
     Returns
     -------
@@ -949,29 +1006,42 @@ def algorithm1_study(cfg: PlanarConfig, variants: dict, references: dict, n_tria
     """
     n_trials = check_int("n_trials", n_trials, minimum=1)
     fail_factor = check_positive("fail_factor", fail_factor)
+    perturbation = cfg.replace(perturbation=perturbation).perturbation     # validated there
+    runs = [0.0] + ([perturbation, -perturbation] if perturbation else [])
     rows = []
     for rlab, over in references.items():
         c = cfg.replace(controllers=("MPC",), dhc_variants=dict(variants), n_trials=n_trials, **over)
         rpos = reference_signal(c)
         for case, sigma in c.cases.items():
-            m, Ixx, _ = case_parameters(case, sigma, c.n_trials, c.seed, c.nonphysical)
-            rms_mpc = None
+            rms_mpc = [None] * len(runs)
             for name in c.all_controllers:
-                t, X, U, ctrl, extra = simulate(name, m, Ixx, c, track_rho=True, case=case)
-                tm = tracking_metrics(X, rpos)
-                d = _dhc_of(ctrl)
-                div = tm["diverged"] | (np.asarray(d.diverged) if d is not None else False)
-                if name == "MPC":
-                    rms_mpc = np.where(tm["diverged"], np.inf, tm["rms"])
-                with np.errstate(invalid="ignore"):
-                    failed = div if rms_mpc is None else div | ~(np.asarray(tm["rms"], float) <= fail_factor * rms_mpc)
-                rho = extra["rho_max"]
-                rows.append(dict(reference=rlab, case=case, controller=name, n_trials=len(m),
-                                 started=float(np.mean(extra["dhc_started"])) if d is not None else np.nan,
-                                 active=float(np.mean(extra["dhc_active"])) if d is not None else np.nan,
-                                 diverged=float(np.mean(div)), failed=float(np.mean(failed)),
-                                 rho_A_median=float(np.nanmedian(rho)) if np.any(np.isfinite(rho)) else np.nan,
-                                 rho_A_above_1=float(np.mean(rho > 1)) if np.any(np.isfinite(rho)) else np.nan,
-                                 track_rms_median=float(np.nanmedian(np.where(tm["diverged"], np.nan, tm["rms"])))
-                                 if not tm["diverged"].all() else np.nan))
+                outcome = []
+                for j, eps in enumerate(runs):
+                    cj = c if eps == 0 else perturbed(c, eps)
+                    m, Ixx, _ = _draws(case, sigma, cj)
+                    t, X, U, ctrl, extra = simulate(name, m, Ixx, cj, track_rho=True, case=case)
+                    tm = tracking_metrics(X, rpos)
+                    d = _dhc_of(ctrl)
+                    div = tm["diverged"] | (np.asarray(d.diverged) if d is not None else False)
+                    if name == "MPC":
+                        rms_mpc[j] = np.where(tm["diverged"], np.inf, tm["rms"])
+                    with np.errstate(invalid="ignore"):
+                        failed = div if rms_mpc[j] is None else \
+                            div | ~(np.asarray(tm["rms"], float) <= fail_factor * rms_mpc[j])
+                    rms = np.where(tm["diverged"], np.nan, np.asarray(tm["rms"], float))
+                    outcome.append(dict(div=div, failed=failed, rho=extra["rho_max"], rms=rms, has_dhc=d is not None,
+                                        started=np.asarray(extra["dhc_started"]) if d is not None else None,
+                                        active=np.asarray(extra["dhc_active"]) if d is not None else None))
+                o = outcome[0]
+                rho, rms = o["rho"], o["rms"]
+                row = dict(reference=rlab, case=case, controller=name, n_trials=c.n_trials,
+                           started=float(np.mean(o["started"])) if o["has_dhc"] else np.nan,
+                           active=float(np.mean(o["active"])) if o["has_dhc"] else np.nan,
+                           diverged=float(np.mean(o["div"])), failed=float(np.mean(o["failed"])),
+                           rho_A_median=float(np.nanmedian(rho)) if np.any(np.isfinite(rho)) else np.nan,
+                           rho_A_above_1=float(np.mean(rho > 1)) if np.any(np.isfinite(rho)) else np.nan,
+                           track_rms_median=float(np.nanmedian(rms)) if np.isfinite(rms).any() else np.nan)
+                if len(outcome) > 1:
+                    row["n_rounding_sensitive"] = int(np.logical_or.reduce([_moved(o, q) for q in outcome[1:]]).sum())
+                rows.append(row)
     return pd.DataFrame(rows)

@@ -15,6 +15,7 @@ import pandas as pd
 from scipy import stats
 
 from ..method.bounds import matrix_norm
+from ..pipeline.rounding import N_SENSITIVE
 from .study import BOUNDS, PAPER_N_TRIALS, PAPER_SIGMAS, ToyConfig
 
 __all__ = ["LABELS", "summarize", "diagnostics", "bias_table", "growth", "ordering", "sweep_table",
@@ -49,6 +50,12 @@ def _groups(trials: pd.DataFrame):
         yield int(M), sig, T, arr
 
 
+def _n_marked(table: pd.DataFrame) -> int:
+    """Rounding-sensitive trials behind a table's plotted statistics (its ``n_rounding_sensitive*`` columns)."""
+    cols = [c for c in table.columns if c.startswith(N_SENSITIVE)]
+    return int(table[cols].to_numpy(float).sum()) if cols else 0
+
+
 def _holds(bound: np.ndarray, err: np.ndarray) -> np.ndarray:
     """Fraction of trials with bound >= error, over the trials where the bound is defined (NaN if none)."""
     ok = ~np.isnan(bound)
@@ -71,7 +78,8 @@ def summarize(trials: pd.DataFrame) -> pd.DataFrame:
         ``n_snapshots, sigma, median_rel_noise, median_rel_error, median_ci_low, median_ci_high,
         q05/q25/q75/q95_rel_error``, then ``median_<bound>`` and ``frac_<bound>_holds`` for every
         bound of :data:`~dhc_study.toy.study.BOUNDS` (a-priori: among trials where it applies) and
-        ``frac_apriori_applies``.
+        ``frac_apriori_applies``, and ``n_rounding_sensitive:median_rigorous`` (trials whose rigorous
+        bound carries more than 1e-6 of realised rounding; :mod:`dhc_study.pipeline.rounding`).
     """
     rows = []
     for M, sig, T, arr in _groups(trials):
@@ -93,6 +101,11 @@ def summarize(trials: pd.DataFrame) -> pd.DataFrame:
             out[f"frac_{b}_holds"] = _holds(v, err)
         out["frac_apriori_applies"] = np.isfinite(arr("apriori")).mean(1)
         out["frac_apriori_hp_applies"] = np.isfinite(arr("apriori_hp")).mean(1)
+        if "rigorous_rounding" in trials:
+            # Trials whose rigorous bound carries more than 1e-6 of realised rounding (make check's relative
+            # tolerance): its median is then the machine's, not only the problem's.
+            with np.errstate(invalid="ignore"):
+                out[f"{N_SENSITIVE}:median_rigorous"] = (arr("rigorous_rounding") > 1e-6 * arr("rigorous")).sum(1)
         rows.append(pd.DataFrame(out))
     return pd.concat(rows, ignore_index=True)
 
@@ -160,6 +173,8 @@ def bias_table(trials: pd.DataFrame, cfg: ToyConfig) -> pd.DataFrame:
                 "spread": np.median(matrix_norm(Gh - med[:, None], cfg.norm), 1) / zn,
                 "median_error": np.median(matrix_norm(Gh - G, cfg.norm), 1) / zn,
                 "tls_equals_ls": M - 1 <= q,
+                **({N_SENSITIVE: arr("tls_rounding_sensitive").sum(1) if est == "TLS" else 0}
+                   if "tls_rounding_sensitive" in trials else {}),
             }))
     return pd.concat(rows, ignore_index=True)
 
@@ -257,7 +272,10 @@ def sweep_table(trials: pd.DataFrame, cfg: ToyConfig) -> pd.DataFrame:
     t["median_kappa_clean"] = d["median_kappa_clean"].to_numpy()
     t["frac_first_order_valid"] = d["frac_first_order_valid"].to_numpy()
     b = bias_table(trials, cfg)
-    t["median_rel_error_tls"] = b[b["estimator"] == "TLS"]["median_error"].to_numpy()
+    tls = b[b["estimator"] == "TLS"]
+    t["median_rel_error_tls"] = tls["median_error"].to_numpy()
+    if N_SENSITIVE in tls:
+        t[f"{N_SENSITIVE}:median_rel_error_tls"] = tls[N_SENSITIVE].to_numpy()
     return t
 
 
@@ -426,6 +444,7 @@ def plot_error_bounds(table: pd.DataFrame, cfg: ToyConfig, stem=None):
     C = _colors()
     Ms = list(cfg.n_snapshots)
     fig, axes = plotting.figure("page", height=4.6, nrows=2, ncols=len(Ms), sharex=True, squeeze=False)
+    fig.rounding_sensitive = _n_marked(table)   # read by plotting.save
     for j, M in enumerate(Ms):
         t = table[table["n_snapshots"] == M]
         s = t["sigma"]
@@ -469,6 +488,7 @@ def plot_bias(bias: pd.DataFrame, cfg: ToyConfig, stem=None):
     C = _colors()
     Ms = list(cfg.n_snapshots)
     fig, axes = plotting.figure("page", height=2.4, ncols=len(Ms), squeeze=False, sharey=True)
+    fig.rounding_sensitive = _n_marked(bias)   # read by plotting.save
     for j, M in enumerate(Ms):
         ax = axes[0, j]
         for est, col in (("LS", C["loose"]), ("TLS", C["tls"])):
@@ -501,6 +521,7 @@ def plot_snapshots(sweep: pd.DataFrame, cfg: ToyConfig, stem=None):
     from ..pipeline import plotting
     C = _colors()
     fig, (ax1, ax2) = plotting.figure(height=3.6, nrows=2, sharex=True)
+    fig.rounding_sensitive = _n_marked(sweep)   # read by plotting.save
     Ms = sweep["n_snapshots"]
     ax1.semilogy(Ms, sweep["median_kappa_clean"], color=C["data"], marker="s", ms=3)
     ax1.set_ylabel(r"$\kappa(\Omega)$, clean (median)")

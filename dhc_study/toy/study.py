@@ -49,6 +49,8 @@ INPUT_KINDS = ("gaussian_per_trial", "gaussian_fixed", "step")
 SIGMA_RANGE = (0.0, 1e3)
 #: The bound families, in table order: the paper's two corollaries under three readings, and the
 #: rigorous bounds (a-posteriori, a-priori, high-probability a-priori).
+#: Relative size of the data change of the TLS rounding probe (:func:`run_trials`).
+TLS_PROBE = 1e-13
 BOUNDS = ("loose_oracle", "loose_plugin", "loose_data", "tight_oracle", "tight_plugin", "tight_data",
           "rigorous", "apriori", "apriori_hp")
 _MAX_SNAPSHOTS = 40  # the unstable toy system grows ~5.4x per snapshot: beyond this, states overflow 1e30
@@ -259,16 +261,26 @@ def _one_length(cfg: ToyConfig, M: int, sigmas: np.ndarray, U: np.ndarray, Z: np
     # TLS equals LS when k = n + m (the projection is then the identity): skip the work there.
     G_tls = tls_dmdc(obs[..., :-1], Uf, obs[..., 1:]).G if M - 1 > n + m else fit.G
     err_tls = matrix_norm(G_tls - G, cfg.norm) / matrix_norm(G, cfg.norm)
+    # A rounding probe of TLS (its SVD can be ill-conditioned here): the same fit on the data changed in
+    # their 13th digit, far below the noise and far above rounding. A trial whose TLS error then moves by
+    # more than 1e-6 relative is rounding-sensitive (dhc_study.pipeline.rounding).
+    tls_moved = np.zeros(err_tls.shape, bool)
+    if M - 1 > n + m:
+        wiggle = 1 + TLS_PROBE * np.random.default_rng([cfg.seed, M, 7]).standard_normal(obs.shape)
+        obs_p = obs * wiggle
+        e_p = matrix_norm(tls_dmdc(obs_p[..., :-1], Uf, obs_p[..., 1:]).G - G, cfg.norm) / matrix_norm(G, cfg.norm)
+        tls_moved = ~(np.abs(e_p - err_tls) <= 1e-6 * np.abs(err_tls))
     # Relative noise: noise norm over clean-data norm, both over all M observed snapshots (Frobenius).
     eps = (sigmas[:, None] * np.sqrt(np.einsum("tij,tij->t", Z[:, :, :M], Z[:, :, :M]))[None]
            / np.sqrt(np.einsum("tij,tij->t", xi, xi))[None])
     cols = {
         "n_snapshots": np.full(S * T, M), "sigma": np.repeat(sigmas, T), "trial": np.tile(np.arange(T), S),
         "rel_noise": eps.ravel(), "error": b.error.ravel(), "error_tls": err_tls.ravel(),
+        "tls_rounding_sensitive": np.broadcast_to(tls_moved, err_tls.shape).ravel(),
     }
     for name in BOUNDS:
         cols[name] = getattr(b, name).ravel()
-    for name in ("kappa_clean", "kappa_noisy", "tan_theta_clean", "tan_theta_noisy", "eta", "first_order_ok", "ds_over_dH",
+    for name in ("rigorous_rounding", "kappa_clean", "kappa_noisy", "tan_theta_clean", "tan_theta_noisy", "eta", "first_order_ok", "ds_over_dH",
                  "sigma_hat", "zhat_norm"):
         cols[name] = getattr(b, name).ravel()
     cols["full_rank"] = fit.full_rank.ravel()
@@ -298,9 +310,10 @@ def run_trials(cfg: ToyConfig, lengths=None, sigmas=None, n_trials: int | None =
     pandas.DataFrame
         One row per (n_snapshots, sigma, trial): ``rel_noise`` (the relative noise
         :math:`\\varepsilon = \\|\\sigma z\\|_F / \\|\\xi_{1..M}\\|_F` of the trial), ``error`` (LS) and
-        ``error_tls``, every bound of :data:`BOUNDS`, the diagnostics of
-        :class:`~dhc_study.method.bounds.DMDcBounds`, ``full_rank`` and the estimates ``g{i}{j}`` (LS)
-        and ``tls_g{i}{j}`` (entries of :math:`[\\hat A\\;\\hat B]`).
+        ``error_tls`` with ``tls_rounding_sensitive`` (its rounding probe moved it), every bound of
+        :data:`BOUNDS`, the diagnostics of :class:`~dhc_study.method.bounds.DMDcBounds` (with
+        ``rigorous_rounding``), ``full_rank`` and the estimates ``g{i}{j}`` (LS) and ``tls_g{i}{j}``
+        (entries of :math:`[\\hat A\\;\\hat B]`).
     """
     if not isinstance(cfg, ToyConfig):
         raise ValueError(f"cfg must be a ToyConfig; got {type(cfg).__name__}")
