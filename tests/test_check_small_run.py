@@ -40,12 +40,13 @@ def _kernel(env) -> str:
 
 @pytest.mark.notebook
 def test_check_accepts_results_from_two_blas_kernels(tmp_path):
-    """The planar and ground smoke runs under OpenBLAS's Haswell kernel and under the machine's default
-    (another kernel, e.g. SkylakeX) differ in their last digits; `make check`'s comparison accepts both."""
+    """The planar and ground smoke runs under the machine's default OpenBLAS kernel (e.g. SkylakeX) and under
+    Sandybridge (no FMA: the most different rounding an x86 CPU offers) differ in their last digits and in the
+    outcome of rounding-sensitive trials; `make check`'s comparison accepts both."""
     pytest.importorskip("threadpoolctl")
     os.environ.pop("OPENBLAS_CORETYPE", None)
     default = _kernel({})
-    other = "Sandybridge" if default.lower() == "haswell" else "Haswell"
+    other = "Haswell" if default.lower() == "sandybridge" else "Sandybridge"
     assert _kernel({"OPENBLAS_CORETYPE": other}).lower() == other.lower() != default.lower()
     stems = ("02_planar_quadrotor", "03_ground_effect_replay")
     runs = [_make(tmp_path / "x" / "a", *stems), _make(tmp_path / "y" / "b", *stems, OPENBLAS_CORETYPE=other)]
@@ -59,6 +60,9 @@ def test_check_accepts_results_from_two_blas_kernels(tmp_path):
     ma = json.loads((a / "manifest" / "02_planar_quadrotor.json").read_text())
     mb = json.loads((b / "manifest" / "02_planar_quadrotor.json").read_text())
     assert ma["run_id"] == mb["run_id"], "the kernel is not part of the run: same run, same results"
+    assert ma["run"]["blas"].lower().endswith(default.lower()) and mb["run"]["blas"].lower().endswith(other.lower())
+    # The smoke set holds rounding-sensitive trials (DHC-ss under noise), so their handling is exercised.
+    assert any("rounding-sensitive" in n for n in report.notes), report.notes
     smoke = ROOT / "params" / "smoke.yaml"
     assert verify_tree(a, smoke, [ROOT / "notebooks" / f"{s}.ipynb" for s in stems]).ok
 

@@ -303,6 +303,7 @@ def _compare_csv(rel: str, a: Path, b: Path, report: CheckReport | None = None) 
     if SENSITIVE in da.columns:
         marked = (da[SENSITIVE].astype(str).str.lower() == "true").to_numpy() | \
                  (db[SENSITIVE].astype(str).str.lower() == "true").to_numpy()
+
     def _count(col):
         return np.maximum(da[col].fillna(0).to_numpy(int), db[col].fillna(0).to_numpy(int)) if col in da.columns \
             else np.zeros(len(da), int)

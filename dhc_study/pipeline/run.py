@@ -77,6 +77,20 @@ class Interrupted(Exception):
 _STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 
 
+
+def _blas() -> str | None:
+    """The BLAS library, version and kernel numpy uses in this environment (another kernel rounds otherwise:
+    recorded so that a reader of a manifest knows which one made the results; never compared)."""
+    try:
+        import numpy  # noqa: F401  (loads the BLAS that threadpoolctl then reports)
+        from threadpoolctl import threadpool_info
+    except ImportError:
+        return None
+    for lib in threadpool_info():
+        if lib.get("user_api") == "blas":
+            return " ".join(str(lib.get(k)) for k in ("internal_api", "version", "architecture") if lib.get(k))
+    return None
+
 def _raise(signum, _frame):
     # One stop request is enough: make forwards SIGTERM and, when make then dies, the parent-death
     # signal follows; a second signal must not interrupt the clean-up.
@@ -387,7 +401,8 @@ def cmd_run(args) -> int:
                     if (ROOT / "requirements.lock").is_file() else None,
                     # How long the run took, where (recorded, never compared: the README renders it).
                     "run": {"wall_seconds": round(wall, 1), "cpu_seconds": round(cpu.ru_utime + cpu.ru_stime, 1),
-                            "cpu_count": os.cpu_count(), "load_average": round(os.getloadavg()[0], 2)},
+                            "cpu_count": os.cpu_count(), "load_average": round(os.getloadavg()[0], 2),
+                            "blas": _blas()},
                     "files": files}
         old = signal.pthread_sigmask(signal.SIG_BLOCK, set(_STOP_SIGNALS))
         try:
