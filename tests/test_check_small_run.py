@@ -40,16 +40,22 @@ def _kernel(env) -> str:
 
 @pytest.mark.notebook
 def test_check_accepts_results_from_two_blas_kernels(tmp_path):
-    """The planar and ground smoke runs under the machine's default OpenBLAS kernel (e.g. SkylakeX) and under
-    Sandybridge (no FMA: the most different rounding an x86 CPU offers) differ in their last digits and in the
-    outcome of rounding-sensitive trials; `make check`'s comparison accepts both."""
+    """The planar and ground smoke runs under the machine's default OpenBLAS kernel (e.g. SkylakeX) and SIMD, and
+    under Sandybridge (no FMA: the most different rounding an x86 CPU offers) with numpy's lowest SIMD target
+    (another CPU, emulated), differ in their last digits and in the outcome of rounding-sensitive trials;
+    `make check`'s comparison accepts both."""
     pytest.importorskip("threadpoolctl")
     os.environ.pop("OPENBLAS_CORETYPE", None)
     default = _kernel({})
     other = "Haswell" if default.lower() == "sandybridge" else "Sandybridge"
     assert _kernel({"OPENBLAS_CORETYPE": other}).lower() == other.lower() != default.lower()
     stems = ("02_planar_quadrotor", "03_ground_effect_replay")
-    runs = [_make(tmp_path / "x" / "a", *stems), _make(tmp_path / "y" / "b", *stems, OPENBLAS_CORETYPE=other)]
+    # ... and numpy's own loops limited to its lowest SIMD target (an older CPU's), where the machine has more.
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    wide = " ".join(f for f in __cpu_dispatch__[1:] if __cpu_features__.get(f))
+    env_b = dict(OPENBLAS_CORETYPE=other, **({"NPY_DISABLE_CPU_FEATURES": wide} if wide else {}))
+    runs = [_make(tmp_path / "x" / "a", *stems), _make(tmp_path / "y" / "b", *stems, **env_b)]
     for p in runs:
         _done(p)
     a, b = tmp_path / "x" / "a", tmp_path / "y" / "b"
@@ -61,6 +67,7 @@ def test_check_accepts_results_from_two_blas_kernels(tmp_path):
     mb = json.loads((b / "manifest" / "02_planar_quadrotor.json").read_text())
     assert ma["run_id"] == mb["run_id"], "the kernel is not part of the run: same run, same results"
     assert ma["run"]["blas"].lower().endswith(default.lower()) and mb["run"]["blas"].lower().endswith(other.lower())
+    assert not wide or ma["run"]["simd"] != mb["run"]["simd"]
     # The smoke set holds rounding-sensitive trials (DHC-ss under noise), so their handling is exercised.
     assert any("rounding-sensitive" in n for n in report.notes), report.notes
     smoke = ROOT / "params" / "smoke.yaml"

@@ -177,6 +177,9 @@ TOLERANCES: tuple[Tolerance, ...] = (
               "every other planar quantity comes from trajectories computed by a QP solved to 1e-7 (OSQP's "
               "eps_abs): an absolute difference below that is the solver's resolution (an overshoot of 1e-9 m "
               "differed between two BLAS kernels on the smoke set)"),
+    Tolerance("*table1*.csv", "*", 1e-6, 1e-7,
+              "every other Table I quantity: as the planar trials it summarises (QP resolution; an overshoot "
+              "median of 3e-8 differed by 2e-12 between two CPUs)"),
     Tolerance("*.md", "*", 1e-3, 1e-12, "tables and headlines as displayed: rounded to 3-4 digits"),
     Tolerance("*.tex", "*", 1e-3, 1e-12, "tables as displayed: rounded to 3-4 digits"),
     Tolerance("*", "*", 1e-6, 1e-12,

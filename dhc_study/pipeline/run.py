@@ -78,6 +78,15 @@ _STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 
 
 
+def _simd() -> str | None:
+    """The SIMD extensions numpy dispatches to here (its own loops round by them; recorded, never compared)."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    except ImportError:
+        return None
+    return " ".join(f for f in __cpu_dispatch__ if __cpu_features__.get(f)) or None
+
+
 def _blas() -> str | None:
     """The BLAS library, version and kernel numpy uses in this environment (another kernel rounds otherwise:
     recorded so that a reader of a manifest knows which one made the results; never compared)."""
@@ -402,7 +411,7 @@ def cmd_run(args) -> int:
                     # How long the run took, where (recorded, never compared: the README renders it).
                     "run": {"wall_seconds": round(wall, 1), "cpu_seconds": round(cpu.ru_utime + cpu.ru_stime, 1),
                             "cpu_count": os.cpu_count(), "load_average": round(os.getloadavg()[0], 2),
-                            "blas": _blas()},
+                            "blas": _blas(), "simd": _simd()},
                     "files": files}
         old = signal.pthread_sigmask(signal.SIG_BLOCK, set(_STOP_SIGNALS))
         try:

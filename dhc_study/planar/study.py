@@ -174,9 +174,11 @@ class PlanarConfig:
         MPC input penalised absolutely (a reading of the paper; see
         :class:`~dhc_study.planar.controllers.MPC`).
     perturbation : float, default 0
-        Relative change of every trial's drawn m and Ixx, ``|perturbation| <= 1e-9``: the rerun
-        that finds rounding-sensitive trials (:func:`perturbed`). Not a parameter change: 1e-12
-        is far below any measurement of a mass, yet above the rounding of one step.
+        The rounding probe, ``|perturbation| <= 1e-9``, of the reruns that find rounding-sensitive
+        trials (:func:`perturbed`): every trial's drawn m and Ixx change by this relative amount, and
+        the state gets a fresh relative jitter of this size at every step (its own seed). Not a
+        parameter change: 1e-12 is far below any measurement of a mass, yet above the rounding of
+        one step.
     """
 
     cases: dict = None
@@ -599,7 +601,8 @@ def simulate(name: str, m, Ixx, cfg: PlanarConfig, noise=None, force=None, track
         differed from the reference after the initialisation by more than 1 µm, relative to
         1 + |r|: smaller corrections are below the QP's resolution and their presence is decided by
         rounding), ``rho_max`` (if ``track_rho``),
-        ``n_nonfinite`` (controller-side bad-sample count).
+        ``n_nonfinite`` (per trial: the steps whose measurement was non-finite, which the controllers
+        skip; a trial that diverged counts every step from then on).
     """
     m = np.asarray(m, float)
     Ixx = np.asarray(Ixx, float)
@@ -618,12 +621,18 @@ def simulate(name: str, m, Ixx, cfg: PlanarConfig, noise=None, force=None, track
     d = _dhc_of(ctrl)
     started = np.zeros(n, bool)
     active = np.zeros(n, bool)
+    n_bad = np.zeros(n, int)
     rho_max = np.full(n, np.nan)
+    # The rounding probe (cfg.perturbation): fresh relative jitter of the state at every step, as another
+    # machine's rounding injects, only larger; its own seed per sign, case and controller.
+    jitter = None if not cfg.perturbation else np.random.default_rng(
+        [cfg.seed, int(cfg.perturbation > 0), zlib.crc32(case.encode()), zlib.crc32(name.encode())])
     with np.errstate(all="ignore"):
         for k in range(T):
             if k_step is not None and k == k_step:
                 plant.set_parameters(m * cfg.step_mass, Ixx * cfg.step_inertia)
             y = x if noise is None else x + noise[:, k]
+            n_bad += ~np.isfinite(y).all(axis=1)      # per trial: the controllers skip such samples
             u = ctrl.step(y, r[k])
             if cfg.hover_thrust == "true" and name != "MRAC":
                 m_ff = plant.m
@@ -631,6 +640,8 @@ def simulate(name: str, m, Ixx, cfg: PlanarConfig, noise=None, force=None, track
                 m_ff = getattr(ctrl, "m_ff", M_NOM)
             u = plant.applied(u, m_ff)
             x = plant.step(x, u, m_ff, None if force is None else force[:, k])
+            if jitter is not None:
+                x = x * (1.0 + abs(cfg.perturbation) * jitter.standard_normal(x.shape))
             # A diverged trial is a result, not an error: beyond 1e6 (m, rad, per s) a state is
             # set to NaN (the metrics' bound is 1e3 m), so controllers skip it from then on.
             x = np.where(np.abs(x) < 1e6, x, np.nan)
@@ -650,9 +661,7 @@ def simulate(name: str, m, Ixx, cfg: PlanarConfig, noise=None, force=None, track
                         rho = np.full(n, np.nan)
                         rho[ok] = np.max(np.abs(np.linalg.eigvals(A[ok])), axis=-1)
                         rho_max = np.fmax(rho_max, rho)
-    inner = _inner(ctrl)
-    extra = dict(dhc_started=started, dhc_active=active, rho_max=rho_max,
-                 n_nonfinite=np.full(n, int(getattr(inner, "n_nonfinite", 0))))
+    extra = dict(dhc_started=started, dhc_active=active, rho_max=rho_max, n_nonfinite=n_bad)
     return np.arange(T + 1) * cfg.dt, X, U, ctrl, extra
 
 
@@ -935,12 +944,14 @@ def paper_readings(cfg: PlanarConfig, n_trials: int = 100, readings: dict | None
 
 
 def perturbed(cfg: PlanarConfig, eps: float) -> PlanarConfig:
-    """``cfg`` with every trial's m and Ixx changed by the relative amount ``eps``.
+    """``cfg`` with the rounding probe ``eps``: m and Ixx changed by the relative amount ``eps``, and a
+    relative jitter of size ``|eps|`` on the state at every step (:attr:`PlanarConfig.perturbation`).
 
-    The rerun that finds rounding-sensitive trials (:mod:`dhc_study.pipeline.rounding`). A relative
-    change of the physical parameters moves every trajectory by about ``eps`` without breaking any
-    exact structure of the problem (a reference that stays collinear, a mode that a zero initial
-    state leaves unexcited), as another BLAS kernel's rounding does, only larger.
+    The rerun that finds rounding-sensitive trials (:mod:`dhc_study.pipeline.rounding`). Both parts move
+    a trajectory by about ``eps`` without breaking any exact structure of the problem (a reference
+    that stays collinear, a state component that stays exactly zero): the parameter change shifts it
+    coherently, the jitter injects fresh differences at every step, as another BLAS kernel's or CPU's
+    rounding does, only larger.
 
     Parameters
     ----------
