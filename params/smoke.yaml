@@ -17,6 +17,17 @@
   n_readings_trials: 2
   n_workers: 1
   t_final: 6.0
+  # Fewer variants than the paper set (every code path still runs): the notebook runs each three times
+  # (the rounding probe), and the two-kernel test runs it twice more.
+  scenarios:
+    "measurement noise, 20 s": {noise_pos: 0.001, noise_angle: 0.001, t_final: 20.0}
+    "thrust saturation": {thrust_max: 0.45}
+  algorithm1_references:
+    "circle + dither": {reference: circle, circle_radius: 1.0, circle_period: 5.0, dither: 0.02}
+  ablation_variants:
+    "DHC-ss": {variant: DHC-ss, max_correction: 0.5}
+    "paper, pinv, no rank check": {variant: paper-pinv, rank_check: false}
+  integral_gate_candidates: [null, 0.1]
 03_ground_effect_replay:
   clearances_r: [1, 3]
   speeds: [0.8, 1.2]
