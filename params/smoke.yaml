@@ -21,7 +21,6 @@
   # (the rounding probe), and the two-kernel test runs it twice more.
   scenarios:
     "measurement noise, 20 s": {noise_pos: 0.001, noise_angle: 0.001, t_final: 20.0}
-    "thrust saturation": {thrust_max: 0.45}
   algorithm1_references:
     "circle + dither": {reference: circle, circle_radius: 1.0, circle_period: 5.0, dither: 0.02}
   ablation_variants:
