@@ -221,6 +221,31 @@ def _agree(a: float, b: float, t: Tolerance) -> bool:
     return abs(a - b) <= t.atol + t.rtol * max(abs(a), abs(b))
 
 
+def differ(rel: str, col: str, x: pd.Series, y: pd.Series) -> np.ndarray:
+    """Element by element: do columns ``x`` and ``y`` (column ``col`` of result file ``rel``) differ beyond
+    the column's row of :data:`TOLERANCES`? Numbers as :func:`_agree` (NaN equals NaN, inf only itself);
+    text and flags exactly (a missing value equals a missing value). ``make check`` and the rounding
+    probes (:func:`~dhc_study.pipeline.rounding.mark`) decide "changed" with this one function.
+
+    Parameters
+    ----------
+    rel : str
+        The result file (``data/planar_trials.csv``).
+    col : str
+        The column.
+    x, y : pandas.Series
+        The column in the two tables, row by row.
+    """
+    if pd.api.types.is_numeric_dtype(x) and pd.api.types.is_numeric_dtype(y) and not pd.api.types.is_bool_dtype(x):
+        t = tolerance(rel, col)
+        a, b = x.to_numpy(float), y.to_numpy(float)
+        with np.errstate(invalid="ignore"):
+            close = np.abs(a - b) <= t.atol + t.rtol * np.maximum(np.abs(a), np.abs(b))
+        nan, inf = np.isnan(a) | np.isnan(b), np.isinf(a) | np.isinf(b)
+        return np.where(nan, np.isnan(a) != np.isnan(b), np.where(inf, a != b, ~close))
+    return _text(x) != _text(y)
+
+
 def _agree_sensitive(a: float, b: float, t: Tolerance, k: int, n: float | None, report) -> bool | None:
     """Agreement of a number in a row holding ``k`` rounding-sensitive trials of ``n``; ``None``: not compared."""
     if bool(_agree(a, b, t)):
@@ -304,8 +329,7 @@ def _compare_csv(rel: str, a: Path, b: Path, report: CheckReport | None = None) 
     # Rounding-sensitive trials (either tree) and the rows that aggregate them (module docstring).
     marked = np.zeros(len(da), bool)
     if SENSITIVE in da.columns:
-        marked = (da[SENSITIVE].astype(str).str.lower() == "true").to_numpy() | \
-                 (db[SENSITIVE].astype(str).str.lower() == "true").to_numpy()
+        marked = np.logical_or(*((d[SENSITIVE].astype(str).str.lower() == "true").to_numpy() for d in (da, db)))
 
     def _count(col):
         return np.maximum(da[col].fillna(0).to_numpy(int), db[col].fillna(0).to_numpy(int)) if col in da.columns \
@@ -328,8 +352,9 @@ def _compare_csv(rel: str, a: Path, b: Path, report: CheckReport | None = None) 
         skip = np.zeros(len(da), bool) if identifier else marked
         if numeric:
             xa, ya = x.to_numpy(float), y.to_numpy(float)
-            bad = np.zeros(len(da), bool)
-            for i in np.flatnonzero(~skip):
+            bad = differ(rel, col, x, y) & ~skip
+            # Only a value beyond its tolerance in a row holding marked trials gets the row's slack.
+            for i in np.flatnonzero(bad & (k > 0)):
                 ok = _agree_sensitive(xa[i], ya[i], t, int(k[i]), n_rows[i], report)
                 skipped += ok is None
                 bad[i] = ok is False
@@ -338,7 +363,7 @@ def _compare_csv(rel: str, a: Path, b: Path, report: CheckReport | None = None) 
                 problems.append(f"column {col!r}: {int(bad.sum())} values differ beyond rtol {t.rtol:g}, "
                                 f"atol {t.atol:g} (first at row {i + 2}: {xa[i]!r} vs {ya[i]!r}; {t.reason})")
         else:
-            diff = (_text(x) != _text(y)) & ~skip
+            diff = differ(rel, col, x, y) & ~skip
             if diff.any():
                 i = int(np.flatnonzero(diff)[0])
                 problems.append(f"column {col!r}: text differs (first at row {i + 2}: {x.iloc[i]!r} vs "

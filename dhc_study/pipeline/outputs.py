@@ -13,6 +13,8 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
+from .rounding import SENSITIVE
+
 __all__ = ["atomic_path", "strict", "write_csv", "write_json", "write_text", "output_dirs", "save_figure"]
 
 
@@ -162,7 +164,7 @@ def save_figure(fig, stem, formats=("png", "pdf"), dpi: int = 200, rounding_sens
         target = stem.with_suffix("." + fmt)
         meta = {"CreationDate": None} if fmt == "pdf" else ({"Software": None} if fmt == "png" else None)
         if k and fmt == "png":
-            meta["rounding_sensitive"] = str(k)
+            meta[SENSITIVE] = str(k)
         with atomic_path(target) as tmp:
             fig.savefig(tmp, format=fmt, dpi=dpi, metadata=meta, bbox_inches="tight")
         paths.append(target)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-__all__ = ["SENSITIVE", "N_SENSITIVE", "PROBES", "mark", "probe", "count"]
+__all__ = ["SENSITIVE", "N_SENSITIVE", "PROBES", "mark", "probe", "count", "counted"]
 
 #: Per-trial column: True on a trial whose outcome the run's perturbation rerun moved.
 SENSITIVE = "rounding_sensitive"
@@ -50,7 +50,7 @@ def mark(base: pd.DataFrame, perturbed: pd.DataFrame, keys, file: str, probes=PR
     -------
     ndarray of bool, aligned with ``base``'s rows.
     """
-    from .check import _agree, tolerance
+    from .check import differ, tolerance
 
     keys = list(keys)
     missing = [k for k in keys if k not in base.columns or k not in perturbed.columns]
@@ -66,15 +66,9 @@ def mark(base: pd.DataFrame, perturbed: pd.DataFrame, keys, file: str, probes=PR
     for col in base.columns:
         if col in keys or col in (SENSITIVE, N_SENSITIVE) or col not in b.columns:
             continue
-        t = tolerance(file, col)
-        if not t.compare and col not in probes:
+        if not tolerance(file, col).compare and col not in probes:
             continue
-        x, y = base[col], b[col]
-        if pd.api.types.is_numeric_dtype(x) and not pd.api.types.is_bool_dtype(x):
-            xa, ya = x.to_numpy(float), y.to_numpy(float)
-            moved |= np.array([not _agree(u, v, t) for u, v in zip(xa, ya)], bool)
-        else:
-            moved |= x.astype(str).to_numpy() != y.astype(str).to_numpy()
+        moved |= differ(file, col, base[col].reset_index(drop=True), b[col].reset_index(drop=True))
     return moved
 
 
@@ -100,6 +94,17 @@ def probe(trials: pd.DataFrame, rerun, eps: float, keys, file: str) -> pd.DataFr
             marked |= mark(trials, rerun(e), keys, file)
     trials[SENSITIVE] = marked
     return trials
+
+
+def counted(trials: pd.DataFrame) -> dict:
+    """``{N_SENSITIVE: count(trials)}`` for a row that aggregates ``trials``; ``{}`` when they carry no marks.
+
+    Parameters
+    ----------
+    trials : DataFrame
+        The trials a table row aggregates.
+    """
+    return {N_SENSITIVE: count(trials)} if SENSITIVE in trials.columns else {}
 
 
 def count(trials: pd.DataFrame) -> int:

@@ -26,7 +26,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from ..pipeline.rounding import N_SENSITIVE, count as n_sensitive
+from ..pipeline.rounding import N_SENSITIVE, SENSITIVE, counted, count as n_sensitive
 
 from .plant import IXX_NOM, M_NOM
 from .study import CONTROLLER_CLASS, PAPER_TRIALS, TARGET
@@ -241,9 +241,9 @@ def paired_comparison(trials: pd.DataFrame, a: str, b: str, case: str, metric: s
     lo, hi = wilson_ci(nb, n, level)
     out = dict(a=a, b=b, case=case, metric=metric, n=n, n_better=nb, n_worse=nw, n_tie=n - nb - nw,
                share_better=nb / n if n else np.nan, ci_lo=lo, ci_hi=hi, p_sign=sign_test(nb, nw))
-    if "rounding_sensitive" in da.columns:
+    if SENSITIVE in da.columns:
         # A pair is as sensitive as either of its trials (make check's slack on the counts).
-        out[N_SENSITIVE] = int((da["rounding_sensitive"].to_numpy(bool) | db["rounding_sensitive"].to_numpy(bool)).sum())
+        out.update(counted(pd.DataFrame({SENSITIVE: da[SENSITIVE].to_numpy(bool) | db[SENSITIVE].to_numpy(bool)})))
     return out
 
 
@@ -332,8 +332,7 @@ def table1(trials: pd.DataFrame, level: float = 0.95, tol: float = TOL_M, n_boot
             n_div = int(d["diverged"].sum())
             row = dict(case=case, controller=ctrl, **{"class": controller_class(ctrl)}, n_trials=len(d),
                        n_unstable=int((~stable).sum()), n_diverged=n_div, n_unsettled=int((~stable).sum()) - n_div)
-            if "rounding_sensitive" in d.columns:
-                row[N_SENSITIVE] = n_sensitive(d)
+            row.update(counted(d))
             for k, met in enumerate(METRICS):
                 v = st[met].to_numpy(float)
                 v = v[np.isfinite(v)]
@@ -485,7 +484,7 @@ def scenario_table(trials: pd.DataFrame, tol: float = TOL_M, level: float = 0.95
                              sse_median=float(np.median(e)) if e.size else np.nan, sse_ci_lo=lo, sse_ci_hi=hi,
                              sse_lo=s_lo, sse_hi=s_hi, within_tol=float(within.mean()),
                              within_tol_ci_lo=wlo, within_tol_ci_hi=whi,
-                             **({N_SENSITIVE: n_sensitive(d)} if "rounding_sensitive" in d.columns else {})))
+                             **counted(d)))
     return pd.DataFrame(rows)
 
 
@@ -543,8 +542,7 @@ def ablation_table(trials: pd.DataFrame, infos: dict, labels: dict | None = None
                              sse_y_median=st["sse_y"].median(), sse_z_median=st["sse_z"].median(),
                              sse_z_q975=st["sse_z"].quantile(0.975), within_tol=float(within.mean()),
                              settling_median=st["settling_time"].median(),
-                             **({N_SENSITIVE: n_sensitive(d), "n_trials": len(d)}
-                                if "rounding_sensitive" in d.columns else {})))
+                             **counted(d), **({"n_trials": len(d)} if SENSITIVE in d.columns else {})))
     return pd.DataFrame(rows)
 
 
@@ -1059,8 +1057,8 @@ def perturbation_table(base: pd.DataFrame, perturbed: pd.DataFrame, tol: float =
     wb = b["stable"].astype(bool) & (b["sse_y"] < tol) & (b["sse_z"] < tol)
     d = pd.DataFrame({"delta": (eb - ea).abs(), "moved": (eb - ea).abs() > moved, "flip": wa != wb,
                       "within_base": wa, "within_perturbed": wb})
-    if "rounding_sensitive" in a.columns:
-        d["rounding_sensitive"] = a["rounding_sensitive"].astype(bool)
+    if SENSITIVE in a.columns:
+        d[SENSITIVE] = a[SENSITIVE].astype(bool)
     d = d.reset_index()
     rows = []
     for (case, ctrl), g in d.groupby(["case", "controller"], sort=True):
@@ -1068,5 +1066,5 @@ def perturbation_table(base: pd.DataFrame, perturbed: pd.DataFrame, tol: float =
         rows.append(dict(case=case, controller=ctrl, n_trials=len(g), n_moved=int(g["moved"].sum()),
                          n_flipped=int(g["flip"].sum()), max_delta_m=float(np.nanmax(delta)) if len(g) else np.nan,
                          within_base=float(g["within_base"].mean()), within_perturbed=float(g["within_perturbed"].mean()),
-                         **({N_SENSITIVE: n_sensitive(g)} if "rounding_sensitive" in g.columns else {})))
+                         **counted(g)))
     return pd.DataFrame(rows)

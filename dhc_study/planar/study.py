@@ -41,7 +41,7 @@ from .plant import G, IXX_NOM, M_NOM, THRUST_MAX, PlanarQuadrotor, draw_paramete
 __all__ = ["BASE_CONTROLLERS", "BASELINES", "CONTROLLER_CLASS", "DEFAULT_DHC_VARIANTS", "COLUMNS",
            "PlanarConfig", "validate_config", "case_parameters", "exogenous", "reference_signal", "simulate",
            "run_case", "run_study", "run_scenarios", "mpc_closed_loop_radius", "sfc_gain_check",
-           "sfc_stability_margin", "paper_readings", "algorithm1_study", "perturbed", "SS_VARIANT"]
+           "sfc_stability_margin", "paper_readings", "algorithm1_study", "perturbed", "probe_rounding", "SS_VARIANT"]
 
 BASE_CONTROLLERS = ("SFC", "MPC", "MRAC")
 #: Baselines of :mod:`dhc_study.planar.baselines` (run when that module provides them).
@@ -963,6 +963,25 @@ def perturbed(cfg: PlanarConfig, eps: float) -> PlanarConfig:
     if not isinstance(eps, (int, float, np.floating)) or not eps or abs(eps) > 1e-9:
         raise ValueError(f"eps must be a non-zero relative change within +-1e-9; got {eps!r}")
     return cfg.replace(perturbation=float(eps))
+
+
+def probe_rounding(trials: pd.DataFrame, cfg: PlanarConfig, eps: float) -> pd.DataFrame:
+    """Mark the rounding-sensitive trials of ``run_study(cfg)``'s table: :func:`~dhc_study.pipeline.rounding.probe`
+    over the reruns ``run_study(perturbed(cfg, +-eps))`` (in place; returned).
+
+    Parameters
+    ----------
+    trials : DataFrame
+        The trial table of :func:`run_study` with ``cfg``.
+    cfg : PlanarConfig
+        Its parameters.
+    eps : float
+        The probe's relative size (0: nothing is rerun, nothing marked).
+    """
+    from ..pipeline import rounding
+
+    return rounding.probe(trials, lambda e: run_study(perturbed(cfg, e), keep_trajectories=False)[0], eps,
+                          ["case", "trial", "controller"], "data/planar_trials.csv")
 
 
 def _draws(case: str, sigma: float, cfg: PlanarConfig):
